@@ -54,7 +54,7 @@ services:
   worker:
     build: .  # the same image as the api (so `up` never tries to pull it)
     image: autoragdoll:latest
-    command: ["celery", "-A", "worker.celery_app", "worker", "--pool=prefork",
+    command: ["celery", "-A", "autoragdoll.worker.celery_app", "worker", "--pool=prefork",
               "--concurrency=1", "-Q", "autoragdoll", "--without-mingle", "--without-gossip",
               "--loglevel=INFO"]
     environment: *env
@@ -66,7 +66,7 @@ services:
     deploy:
       replicas: 2
     healthcheck:  # the worker's own node answers a remote-control ping over Redis
-      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d celery@$$HOSTNAME --timeout 5"]
+      test: ["CMD-SHELL", "celery -A autoragdoll.worker.celery_app inspect ping -d celery@$$HOSTNAME --timeout 5"]
       interval: 30s
       timeout: 15s
       retries: 3

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import time
 
-from pipeline import decomposition, samples
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import run_pipeline
+from autoragdoll.pipeline import decomposition, samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import run_pipeline
 
 
 def main() -> None:

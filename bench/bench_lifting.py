@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline import samples
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import run_pipeline
+from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import run_pipeline
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from tests.pipeline.model_runs import model_options
 from tests.pipeline.skeleton_checks import has_spine, leaves
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import argparse
 
+from autoragdoll.pipeline import projection, samples, silhouette, triangulation
+from autoragdoll.pipeline.options import PipelineOptions
 from bench.common import best_of
-from pipeline import projection, samples, silhouette, triangulation
-from pipeline.options import PipelineOptions
 
 # samples.make segments giving about 1k, 10k, 50k and 200k vertices for the humanoid.
 SEGMENTS = (10, 36, 84, 162)

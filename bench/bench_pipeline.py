@@ -11,9 +11,9 @@ import argparse
 import math
 import time
 
-from pipeline import samples
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import STAGES, run_pipeline
+from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import STAGES, run_pipeline
 
 SEGMENTS = (10, 24, 48, 96, 140, 200)
 

@@ -16,10 +16,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline import ragdoll, samples
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import MeshSource, run_pipeline
-from pipeline.results import Mesh, Skeleton
+from autoragdoll.pipeline import ragdoll, samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.results import Mesh, Skeleton
 from tests.pipeline.model_runs import model_options
 
 SHARED_MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"

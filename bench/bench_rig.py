@@ -15,11 +15,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from autoragdoll.pipeline import ragdoll, samples, skinning
+from autoragdoll.pipeline.export import gltf
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Mesh, Skeleton
 from bench.common import best_of
-from pipeline import ragdoll, samples, skinning
-from pipeline.export import gltf
-from pipeline.options import PipelineOptions
-from pipeline.results import Mesh, Skeleton
 
 # samples.make segments giving about 1k, 10k, 50k and 200k vertices for the humanoid.
 SEGMENTS = (10, 36, 84, 162)

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
-from pipeline import samples
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import MeshSource, run_pipeline
-from pipeline.results import Skeleton
+from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.results import Skeleton
 
 MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
 

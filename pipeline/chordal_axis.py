@@ -17,9 +17,9 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from pipeline.errors import DegenerateSkeleton
-from pipeline.options import PipelineOptions
-from pipeline.results import (
+from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import (
     F64,
     JUNCTION,
     SLEEVE,

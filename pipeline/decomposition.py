@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.errors import DegenerateSkeleton
-from pipeline.results import CurveSkeleton, Decomposition, Mesh, frozen_array
+from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.results import CurveSkeleton, Decomposition, Mesh, frozen_array
 
 STAGE = "decomposition"
 CANDIDATES = 24  # nearest axis points scored per vertex

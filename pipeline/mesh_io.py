@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pipeline.errors import (
+from autoragdoll.pipeline.errors import (
     EmptyMesh,
     ExternalReference,
     InvalidGeometry,
@@ -44,8 +44,8 @@ from pipeline.errors import (
     UnreadableMesh,
     UnsupportedFormat,
 )
-from pipeline.options import SUPPORTED_FORMATS, PipelineOptions
-from pipeline.results import Mesh, frozen_array
+from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
+from autoragdoll.pipeline.results import Mesh, frozen_array
 
 STAGE = "mesh_loading"
 

@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from pipeline import (
+from autoragdoll.pipeline import (
     chordal_axis,
     decomposition,
     mesh_io,
@@ -18,10 +18,10 @@ from pipeline import (
     skinning,
     triangulation,
 )
-from pipeline.export import documents, gltf, mjcf, ragdoll_json
-from pipeline.options import PipelineOptions
-from pipeline.results import Mesh, PipelineResult
-from pipeline.timing import StageTimer
+from autoragdoll.pipeline.export import documents, gltf, mjcf, ragdoll_json
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Mesh, PipelineResult
+from autoragdoll.pipeline.timing import StageTimer
 
 # Stage names, in run order, and the row of the 2014 report's Table 1 each maps onto.
 STAGES: dict[str, str] = {
@@ -58,7 +58,7 @@ def run_pipeline(
     """Run the whole pipeline on a mesh (or raw bytes) and return every result.
 
     ``progress(stage, index, total)`` is called before each stage; raising
-    :class:`pipeline.errors.Canceled` from it stops the run at that boundary.
+    :class:`autoragdoll.pipeline.errors.Canceled` from it stops the run at that boundary.
     """
     opts = options or PipelineOptions()
     timer = StageTimer(progress, total=len(STAGES))
@@ -122,7 +122,7 @@ def _diagnostics(mesh: Any, proj: Any, tri: Any, axis: Any, curve: Any, skel: An
     """Numbers a person reads to judge a run: view, triangle classes, pruning, containment."""
     import numpy as np
 
-    from pipeline.results import TRIANGLE_CLASS_NAMES
+    from autoragdoll.pipeline.results import TRIANGLE_CLASS_NAMES
 
     counts = np.bincount(tri.kinds, minlength=len(TRIANGLE_CLASS_NAMES))
     return {

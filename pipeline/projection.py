@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.errors import EmptyMesh
-from pipeline.options import PipelineOptions
-from pipeline.results import Mesh, Projection, frozen_array
+from autoragdoll.pipeline.errors import EmptyMesh
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Mesh, Projection, frozen_array
 
 F64 = NDArray[np.float64]
 

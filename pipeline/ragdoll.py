@@ -20,9 +20,9 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline.errors import DegenerateSkeleton
-from pipeline.options import PipelineOptions
-from pipeline.results import (
+from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import (
     F64,
     I64,
     Body,

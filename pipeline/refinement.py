@@ -19,8 +19,8 @@ import shapely
 import trimesh
 from scipy.spatial import cKDTree
 
-from pipeline.errors import DegenerateSkeleton
-from pipeline.results import (
+from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.results import (
     F64,
     ChordalAxis,
     CurveSkeleton,

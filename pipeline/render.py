@@ -26,7 +26,7 @@ from PIL import Image, ImageChops, ImageColor, ImageDraw, ImageFont
 from scipy.spatial.transform import Rotation
 from shapely.errors import GEOSException
 
-from pipeline.results import (
+from autoragdoll.pipeline.results import (
     ISOLATED,
     JUNCTION,
     SLEEVE,

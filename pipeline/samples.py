@@ -13,7 +13,7 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from pipeline.results import Mesh, Skeleton, frozen_array
+from autoragdoll.pipeline.results import Mesh, Skeleton, frozen_array
 
 Vec = tuple[float, float, float]
 EDGE_PER_SEGMENT = 2.0  # longest edge = this / segments metres (0.083 m at 24 segments)

@@ -20,10 +20,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from pipeline.errors import DegenerateSilhouette
-from pipeline.options import PipelineOptions
-from pipeline.projection import rigged_faces, surface_samples, used_vertices
-from pipeline.results import Mesh, Projection, Silhouette, frozen_array
+from autoragdoll.pipeline.errors import DegenerateSilhouette
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.projection import rigged_faces, surface_samples, used_vertices
+from autoragdoll.pipeline.results import Mesh, Projection, Silhouette, frozen_array
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]

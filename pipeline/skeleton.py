@@ -16,9 +16,9 @@ import networkx as nx
 import numpy as np
 import trimesh
 
-from pipeline.errors import DegenerateSkeleton
-from pipeline.options import PipelineOptions
-from pipeline.results import (
+from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import (
     F64,
     I64,
     ChordalAxis,

@@ -29,8 +29,8 @@ import scipy.sparse as sp
 import trimesh
 from scipy.sparse.linalg import splu
 
-from pipeline.options import PipelineOptions
-from pipeline.results import F64, I64, BoolA, Mesh, Skeleton, SkinWeights, frozen_array
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import F64, I64, BoolA, Mesh, Skeleton, SkinWeights, frozen_array
 
 SLOTS = 4  # columns of SkinWeights.joints / .weights
 HEAT_C = 1.0  # Pinocchio's c in H_vv = c / d^2

@@ -14,9 +14,9 @@ import shapely
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from pipeline.errors import DegenerateSilhouette
-from pipeline.options import PipelineOptions
-from pipeline.results import Silhouette, Triangulation, frozen_array
+from autoragdoll.pipeline.errors import DegenerateSilhouette
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Silhouette, Triangulation, frozen_array
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]

@@ -11,14 +11,14 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 
-from service.api import errors
-from service.api.limits import BodyLimitMiddleware
-from service.api.routes import artifacts, health, jobs
-from service.jobstore import open_store
-from service.queue import JobQueue
-from service.retention import sweep, sweep_orphans
-from service.settings import Settings
-from service.storage import open_storage
+from autoragdoll.service.api import errors
+from autoragdoll.service.api.limits import BodyLimitMiddleware
+from autoragdoll.service.api.routes import artifacts, health, jobs
+from autoragdoll.service.jobstore import open_store
+from autoragdoll.service.queue import JobQueue
+from autoragdoll.service.retention import sweep, sweep_orphans
+from autoragdoll.service.settings import Settings
+from autoragdoll.service.storage import open_storage
 
 log = logging.getLogger(__name__)
 API_VERSION = "1.0.0"
@@ -75,5 +75,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def app_factory() -> FastAPI:
-    """Entry point for ``uvicorn --factory service.app:app_factory`` (settings from env)."""
+    """Entry point for ``uvicorn --factory autoragdoll.service.app:app_factory`` (settings from env)."""
     return create_app(Settings())

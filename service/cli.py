@@ -1,4 +1,4 @@
-"""The ``autoragdoll`` command: sample, rig, and (from service.serve) serve and submit."""
+"""The ``autoragdoll`` command: sample, rig, and (from autoragdoll.service.serve) serve and submit."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from pipeline.errors import PipelineError
-from pipeline.options import PipelineOptions
+from autoragdoll.pipeline.errors import PipelineError
+from autoragdoll.pipeline.options import PipelineOptions
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -49,9 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--debug-images", action="store_true", help="also render the stage pictures")
     add_option_flags(r)
     r.set_defaults(func=_cmd_rig)
-    if importlib.util.find_spec("service.serve") is None:
+    if importlib.util.find_spec("autoragdoll.service.serve") is None:
         return p
-    from service import serve
+    from autoragdoll.service import serve
 
     serve.add_serve_parser(sub)
     serve.add_submit_parser(sub)
@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _sample_names() -> list[str]:
-    from pipeline import samples
+    from autoragdoll.pipeline import samples
 
     return list(samples.NAMES)
 
@@ -97,7 +97,7 @@ def options_from_args(args: argparse.Namespace) -> PipelineOptions:
 
 
 def _cmd_sample(args: argparse.Namespace) -> int:
-    from pipeline import samples
+    from autoragdoll.pipeline import samples
 
     sample = samples.make(args.name, segments=args.segments)
     ext = args.output.suffix.lower().lstrip(".") or "glb"
@@ -108,7 +108,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 
 
 def _cmd_rig(args: argparse.Namespace) -> int:
-    from pipeline.orchestrator import MeshSource, run_pipeline
+    from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 
     opts = options_from_args(args)
     path: Path = args.input
@@ -121,7 +121,7 @@ def _cmd_rig(args: argparse.Namespace) -> int:
     for name, blob in result.artifacts.items():
         _write_atomic(out / name, blob)
     if args.debug_images:
-        from pipeline import render
+        from autoragdoll.pipeline import render
 
         render.render_all(result, out / "debug", png=True)
     t = result.timings["total"]

@@ -26,7 +26,7 @@ import redis
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
-from service.settings import Settings
+from autoragdoll.service.settings import Settings
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 STATUSES: tuple[str, ...] = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED)
@@ -60,7 +60,7 @@ class JobRecord:
     """One job. Times are epoch seconds; ``token`` names the attempt that owns a running job.
 
     artifacts : name -> {"size": int, "sha256": str}, set when the job succeeds
-    error : the failure record of :func:`service.problems.error_record`
+    error : the failure record of :func:`autoragdoll.service.problems.error_record`
     """
 
     id: str

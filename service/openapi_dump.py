@@ -1,4 +1,4 @@
-"""Write (or ``--check``) the committed OpenAPI spec: ``python -m service.openapi_dump``."""
+"""Write (or ``--check``) the committed OpenAPI spec: ``python -m autoragdoll.service.openapi_dump``."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from service.app import create_app
-from service.settings import Settings
+from autoragdoll.service.app import create_app
+from autoragdoll.service.settings import Settings
 
 SPEC_PATH = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
 

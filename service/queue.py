@@ -10,7 +10,7 @@ from typing import Any
 from celery import Celery
 from kombu.transport import sqlalchemy as kombu_sqla
 
-from service.settings import Settings
+from autoragdoll.service.settings import Settings
 
 TASK_RUN_JOB = "autoragdoll.run_job"
 # Embedded (SQLite) broker poll period; the Redis transport blocks instead of polling.

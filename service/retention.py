@@ -6,8 +6,8 @@ from __future__ import annotations
 import logging
 import time
 
-from service.jobstore import JobStore
-from service.storage import Storage
+from autoragdoll.service.jobstore import JobStore
+from autoragdoll.service.storage import Storage
 
 SWEEP_BATCH = 500
 log = logging.getLogger(__name__)

@@ -2,7 +2,7 @@
 
 ``serve`` with no ``AUTORAGDOLL_REDIS_URL`` is the embedded mode: the queue is kombu's
 SQLAlchemy transport on ``DATA/broker.sqlite`` and the job store ``DATA/jobs.sqlite``.
-``python -m service.serve ...`` runs the same commands without the console script.
+``python -m autoragdoll.service.serve ...`` runs the same commands without the console script.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from service.settings import Settings
+from autoragdoll.service.settings import Settings
 
 log = logging.getLogger("autoragdoll.serve")
 WORKER_STOP_TIMEOUT_S = 30.0
@@ -56,7 +56,7 @@ def add_submit_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def cmd_submit(args: argparse.Namespace) -> int:
     """Run the bulk client; exit status 1 when any file failed."""
-    from service.client import run_bulk, summary_table
+    from autoragdoll.service.client import run_bulk, summary_table
 
     options = json.loads(args.options) if args.options else None
     outcomes = run_bulk(list(args.files), server=args.server, out=args.out,
@@ -77,7 +77,7 @@ def _apply_overrides(args: argparse.Namespace) -> Settings:
 
 def worker_command(settings: Settings) -> list[str]:
     """The Celery worker command line ``serve`` runs."""
-    return [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker",
+    return [sys.executable, "-m", "celery", "-A", "autoragdoll.worker.celery_app", "worker",
             "--pool=prefork", f"--concurrency={settings.worker_concurrency}",
             "-Q", settings.queue, "--without-mingle", "--without-gossip", "--without-heartbeat",
             "--loglevel=INFO", "--hostname", f"autoragdoll-{os.getpid()}@%h"]
@@ -118,8 +118,8 @@ class WorkerSupervisor:
 def requeue_orphans(settings: Settings) -> list[str]:
     """Embedded mode, before the (only) worker starts: enqueue every unfinished job that
     has no visible message in the SQLite broker, i.e. one a killed worker had taken."""
-    from service.jobstore import UNFINISHED, open_store
-    from service.queue import JobQueue
+    from autoragdoll.service.jobstore import UNFINISHED, open_store
+    from autoragdoll.service.queue import JobQueue
 
     store = open_store(settings)
     pending = _queued_job_ids(settings)
@@ -162,7 +162,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """Start the worker (unless --no-worker) and serve the API until interrupted."""
     import uvicorn
 
-    from service.app import create_app
+    from autoragdoll.service.app import create_app
 
     settings = _apply_overrides(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -184,7 +184,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m service.serve serve|submit ...``."""
+    """``python -m autoragdoll.service.serve serve|submit ...``."""
     parser = argparse.ArgumentParser(prog="autoragdoll")
     sub = parser.add_subparsers(dest="command", required=True)
     add_serve_parser(sub)

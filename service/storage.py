@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Protocol
 
-from service.settings import Settings
+from autoragdoll.service.settings import Settings
 
 TEMP_PREFIX = ".tmp-"
 READ_CHUNK_BYTES = 256 * 1024

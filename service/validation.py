@@ -14,9 +14,9 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from pipeline.errors import EmptyMesh, ExternalReference, UnreadableMesh
-from pipeline.mesh_io import detect_format
-from pipeline.options import PipelineOptions
+from autoragdoll.pipeline.errors import EmptyMesh, ExternalReference, UnreadableMesh
+from autoragdoll.pipeline.mesh_io import detect_format
+from autoragdoll.pipeline.options import PipelineOptions
 
 MAX_FILENAME_CHARS = 255
 GLB_MAGIC = b"glTF"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import samples
+from autoragdoll.pipeline import samples
 
 SHARED_MODELS: Path = Path(__file__).resolve().parents[1].parent / "shared" / "models"
 SHARED_SKIP_REASON = "../shared/models not present (fresh clone)"

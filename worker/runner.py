@@ -16,13 +16,22 @@ from typing import Any
 
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
-from pipeline.errors import Canceled
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import MeshSource, run_pipeline
-from service.jobstore import CANCELED, FAILED, FINAL, RUNNING, SUCCEEDED, UNFINISHED, JobRecord, JobStore
-from service.problems import error_record, service_error
-from service.settings import Settings
-from service.storage import Storage, input_name
+from autoragdoll.pipeline.errors import Canceled
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.service.jobstore import (
+    CANCELED,
+    FAILED,
+    FINAL,
+    RUNNING,
+    SUCCEEDED,
+    UNFINISHED,
+    JobRecord,
+    JobStore,
+)
+from autoragdoll.service.problems import error_record, service_error
+from autoragdoll.service.settings import Settings
+from autoragdoll.service.storage import Storage, input_name
 
 TOKEN_BYTES = 8
 

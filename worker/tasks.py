@@ -1,4 +1,4 @@
-"""Thin Celery tasks: receive a job id, hand it to :mod:`worker.runner`."""
+"""Thin Celery tasks: receive a job id, hand it to :mod:`autoragdoll.worker.runner`."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from typing import Any
 
 from celery import Task
 
-from service.jobstore import JobStore, open_store
-from service.queue import TASK_RUN_JOB
-from service.storage import Storage, open_storage
-from worker import runner
-from worker.celery_app import app, settings
+from autoragdoll.service.jobstore import JobStore, open_store
+from autoragdoll.service.queue import TASK_RUN_JOB
+from autoragdoll.service.storage import Storage, open_storage
+from autoragdoll.worker import runner
+from autoragdoll.worker.celery_app import app, settings
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.results import Skeleton
+from autoragdoll.pipeline.results import Skeleton
 
 DIGITS = 6  # decimals kept in JSON coordinates: micrometres for a metre-sized model
 

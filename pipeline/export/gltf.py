@@ -43,8 +43,8 @@ import pygltflib as g
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from pipeline.options import PipelineOptions
-from pipeline.results import (
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import (
     F64,
     Body,
     Constraint,
@@ -363,7 +363,7 @@ def constraint_frame(doll: Ragdoll, c: Constraint) -> F64:
 
     Swing axis 1 is the child body's local X made normal to the twist (its local Z, then Y,
     when X is nearly parallel), swing axis 2 = twist x swing axis 1: the convention of
-    :func:`pipeline.ragdoll.swing_axes`.
+    :func:`autoragdoll.pipeline.ragdoll.swing_axes`.
     """
     twist = np.asarray(c.twist_axis, np.float64)
     twist = twist / np.linalg.norm(twist)

@@ -30,7 +30,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from pipeline.ragdoll import (
+from autoragdoll.pipeline.ragdoll import (
     GRAVITY,
     ROLLING_FRICTION_SHARE,
     SLIDING_FRICTION,
@@ -41,7 +41,7 @@ from pipeline.ragdoll import (
     swing_axes,
     vertical_span,
 )
-from pipeline.results import F64, Body, Constraint, Ragdoll, Skeleton
+from autoragdoll.pipeline.results import F64, Body, Constraint, Ragdoll, Skeleton
 
 MAX_TIMESTEP = 0.001
 # Height (m) of a person, the size MAX_TIMESTEP is chosen for.

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.ragdoll import GRAVITY, contact_friction, joint_friction, swing_axes
-from pipeline.results import Body, Constraint, LoopConstraint, Ragdoll, Skeleton
+from autoragdoll.pipeline.ragdoll import GRAVITY, contact_friction, joint_friction, swing_axes
+from autoragdoll.pipeline.results import Body, Constraint, LoopConstraint, Ragdoll, Skeleton
 
 FORMAT = "autoragdoll.ragdoll"
 VERSION = 1

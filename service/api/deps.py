@@ -7,12 +7,12 @@ from typing import Annotated
 
 from fastapi import Depends, Path, Request
 
-from service.api.errors import ProblemError
-from service.jobstore import JobRecord, JobStore, is_job_id
-from service.problems import problem
-from service.queue import JobQueue
-from service.settings import Settings
-from service.storage import Storage
+from autoragdoll.service.api.errors import ProblemError
+from autoragdoll.service.jobstore import JobRecord, JobStore, is_job_id
+from autoragdoll.service.problems import problem
+from autoragdoll.service.queue import JobQueue
+from autoragdoll.service.settings import Settings
+from autoragdoll.service.storage import Storage
 
 
 def get_settings(request: Request) -> Settings:

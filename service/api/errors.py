@@ -11,10 +11,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from pipeline.errors import PipelineError
-from service.api.schemas import Problem
-from service.problems import PROBLEM_MEDIA_TYPE, error_record, problem
-from service.validation import InvalidUpload
+from autoragdoll.pipeline.errors import PipelineError
+from autoragdoll.service.api.schemas import Problem
+from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, error_record, problem
+from autoragdoll.service.validation import InvalidUpload
 
 log = logging.getLogger(__name__)
 _HTTP_CODES = {404: "not-found", 405: "method-not-allowed", 413: "content-too-large",

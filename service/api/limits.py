@@ -8,7 +8,7 @@ import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.problems import PROBLEM_MEDIA_TYPE, problem
+from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, problem
 
 
 class BodyTooLarge(Exception):

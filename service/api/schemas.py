@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from service.jobstore import SUCCEEDED, JobRecord
+from autoragdoll.service.jobstore import SUCCEEDED, JobRecord
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import MeshSource, run_pipeline
-from pipeline.results import PipelineResult
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.results import PipelineResult
 from tests.conftest import SHARED_MODELS
 
 HUMANOIDS = ("cesiumman.glb", "sinbad.glb", "smpl_man_tpose.obj", "homer.obj", "knight_low.off",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.results import Skeleton
+from autoragdoll.pipeline.results import Skeleton
 
 
 def children(skel: Skeleton) -> dict[int, list[int]]:

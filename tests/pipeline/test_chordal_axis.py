@@ -6,9 +6,9 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from pipeline import chordal_axis, projection, samples, silhouette, triangulation
-from pipeline.options import PipelineOptions
-from pipeline.results import ChordalAxis
+from autoragdoll.pipeline import chordal_axis, projection, samples, silhouette, triangulation
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import ChordalAxis
 
 OPTS = PipelineOptions()
 

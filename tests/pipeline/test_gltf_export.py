@@ -16,10 +16,10 @@ import pygltflib
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import samples, skinning
-from pipeline.export import gltf
-from pipeline.options import PipelineOptions
-from pipeline.results import Body, Constraint, Mesh, Ragdoll, Skeleton, SkinWeights, frozen_array
+from autoragdoll.pipeline import samples, skinning
+from autoragdoll.pipeline.export import gltf
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Body, Constraint, Mesh, Ragdoll, Skeleton, SkinWeights, frozen_array
 
 REPO = Path(__file__).resolve().parents[2]
 VALIDATOR_SCRIPT = REPO / "tests" / "pipeline" / "validate_gltf.mjs"
@@ -491,7 +491,7 @@ def _check_joints(doc: pygltflib.GLTF2, doll: Ragdoll, world: dict[int, np.ndarr
 
 
 def test_real_ragdoll_stage_exports_clean(tmp_path: Path) -> None:
-    from pipeline import ragdoll
+    from autoragdoll.pipeline import ragdoll
 
     mesh, skel, skin, _ = rigged("quadruped")
     doll = ragdoll.run(mesh, skel, options=OPTIONS)

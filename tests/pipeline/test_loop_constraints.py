@@ -19,10 +19,10 @@ import pybullet as pb
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import ragdoll, samples, skinning
-from pipeline.export import gltf, mjcf, ragdoll_json
-from pipeline.options import PipelineOptions
-from pipeline.results import LoopConstraint, Mesh, Ragdoll, Skeleton, frozen_array
+from autoragdoll.pipeline import ragdoll, samples, skinning
+from autoragdoll.pipeline.export import gltf, mjcf, ragdoll_json
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import LoopConstraint, Mesh, Ragdoll, Skeleton, frozen_array
 from tests.pipeline.test_gltf_export import assert_clean, validate
 from tests.pipeline.test_physics_mujoco import _pivot_gaps, weld_drift
 from tests.pipeline.test_physics_pybullet import STEP, build

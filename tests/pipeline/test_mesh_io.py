@@ -18,9 +18,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from pipeline import errors, mesh_io
-from pipeline.options import SUPPORTED_FORMATS, PipelineOptions
-from pipeline.results import Mesh
+from autoragdoll.pipeline import errors, mesh_io
+from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
+from autoragdoll.pipeline.results import Mesh
 
 SHARED_MODELS = Path(__file__).resolve().parents[2].parent / "shared" / "models"
 SHARED_SKIP = "../shared/models not present (fresh clone)"

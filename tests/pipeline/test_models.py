@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from tests.conftest import SHARED_MODELS, require_shared_models, shared_model_files
 from tests.pipeline.model_runs import HUMANOIDS, QUADRUPEDS, UNIT_SCALES, run_model
 from tests.pipeline.skeleton_checks import has_spine, leaves

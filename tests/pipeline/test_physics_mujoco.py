@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import ragdoll, samples
-from pipeline.export import mjcf, ragdoll_json
-from pipeline.options import PipelineOptions
+from autoragdoll.pipeline import ragdoll, samples
+from autoragdoll.pipeline.export import mjcf, ragdoll_json
+from autoragdoll.pipeline.options import PipelineOptions
 
 SAMPLES = ("humanoid", "quadruped", "octopus")
 REST_SECONDS = 2.0

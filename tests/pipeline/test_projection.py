@@ -9,9 +9,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from pipeline import projection, samples
-from pipeline.options import PipelineOptions
-from pipeline.results import Mesh, Projection, frozen_array
+from autoragdoll.pipeline import projection, samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Mesh, Projection, frozen_array
 
 OPTS = PipelineOptions()
 X, Y, Z = np.eye(3)

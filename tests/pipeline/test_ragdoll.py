@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import ragdoll, samples
-from pipeline.options import PipelineOptions
-from pipeline.results import Body, Mesh, Ragdoll, Skeleton, frozen_array
+from autoragdoll.pipeline import ragdoll, samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Body, Mesh, Ragdoll, Skeleton, frozen_array
 
 SAMPLES = ("humanoid", "quadruped", "octopus")
 SHAPES = ("capsule", "ellipsoid", "box")

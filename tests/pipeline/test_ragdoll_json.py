@@ -12,10 +12,10 @@ import jsonschema
 import numpy as np
 import pytest
 
-from pipeline import ragdoll, samples
-from pipeline.export import mjcf, ragdoll_json
-from pipeline.options import PipelineOptions
-from pipeline.results import Ragdoll, Skeleton
+from autoragdoll.pipeline import ragdoll, samples
+from autoragdoll.pipeline.export import mjcf, ragdoll_json
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Ragdoll, Skeleton
 
 SCHEMA = Path(__file__).resolve().parents[2] / "openapi" / "ragdoll.schema.json"
 REL = 1e-5

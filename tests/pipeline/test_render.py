@@ -13,8 +13,8 @@ from PIL import Image
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline import render, samples
-from pipeline.results import (
+from autoragdoll.pipeline import render, samples
+from autoragdoll.pipeline.results import (
     TRIANGLE_CLASS_NAMES,
     Body,
     ChordalAxis,
@@ -396,7 +396,7 @@ def test_decomposition_tags_regions_with_names(stages):
 
 
 def test_render_all_draws_every_stage_of_a_real_run(tmp_path):
-    from pipeline.orchestrator import run_pipeline
+    from autoragdoll.pipeline.orchestrator import run_pipeline
 
     result = run_pipeline(samples.to_mesh(samples.make("humanoid", segments=16)))
     written = render.render_all(result, tmp_path, png=True)

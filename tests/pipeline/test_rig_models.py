@@ -25,10 +25,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from pipeline import ragdoll, samples
-from pipeline.export import gltf
-from pipeline.orchestrator import run_pipeline
-from pipeline.results import PipelineResult, Ragdoll
+from autoragdoll.pipeline import ragdoll, samples
+from autoragdoll.pipeline.export import gltf
+from autoragdoll.pipeline.orchestrator import run_pipeline
+from autoragdoll.pipeline.results import PipelineResult, Ragdoll
 from tests.conftest import require_shared_models, shared_model_files
 from tests.pipeline.model_runs import run_model
 from tests.pipeline.test_gltf_export import assert_clean, assert_skin_follows_bodies, validate

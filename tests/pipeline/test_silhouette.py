@@ -10,10 +10,10 @@ import shapely
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from pipeline import projection, samples, silhouette
-from pipeline.errors import DegenerateSilhouette
-from pipeline.options import PipelineOptions
-from pipeline.results import Mesh, Projection, Silhouette, frozen_array
+from autoragdoll.pipeline import projection, samples, silhouette
+from autoragdoll.pipeline.errors import DegenerateSilhouette
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Mesh, Projection, Silhouette, frozen_array
 
 CONTOUR, ALPHA = PipelineOptions(), PipelineOptions(silhouette="alpha")
 

@@ -10,10 +10,10 @@ import trimesh
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from pipeline import samples
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import run_pipeline
-from pipeline.results import Mesh, PipelineResult, frozen_array
+from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import run_pipeline
+from autoragdoll.pipeline.results import Mesh, PipelineResult, frozen_array
 from tests.pipeline.skeleton_checks import has_spine, leaves
 
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline import samples, skinning
-from pipeline.options import PipelineOptions
-from pipeline.results import Mesh, Skeleton, SkinWeights, frozen_array
+from autoragdoll.pipeline import samples, skinning
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import Mesh, Skeleton, SkinWeights, frozen_array
 
 OPTIONS = PipelineOptions()
 SHORT_EDGE = 0.02  # m: edges this short must not carry a weight jump above MAX_JUMP

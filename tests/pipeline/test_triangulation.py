@@ -12,10 +12,10 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pipeline import mesh_io, projection, samples, silhouette, triangulation
-from pipeline.errors import DegenerateSilhouette
-from pipeline.options import PipelineOptions
-from pipeline.results import ISOLATED, JUNCTION, SLEEVE, TERMINAL, Mesh, Projection, Silhouette
+from autoragdoll.pipeline import mesh_io, projection, samples, silhouette, triangulation
+from autoragdoll.pipeline.errors import DegenerateSilhouette
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.results import ISOLATED, JUNCTION, SLEEVE, TERMINAL, Mesh, Projection, Silhouette
 from tests.pipeline.test_silhouette import make_mesh, view_along_z
 
 MODELS = Path(__file__).resolve().parents[2].parent / "shared" / "models"

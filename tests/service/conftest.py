@@ -21,8 +21,8 @@ from service_stack import (  # noqa: E402
     settings_kwargs,
 )
 
-from service.app import create_app  # noqa: E402
-from service.settings import Settings  # noqa: E402
+from autoragdoll.service.app import create_app  # noqa: E402
+from autoragdoll.service.settings import Settings  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -31,11 +31,11 @@ import httpx
 import redis
 from fastapi.testclient import TestClient
 
-from pipeline import samples
-from service.app import create_app
-from service.jobstore import JobStore, open_store
-from service.settings import Settings
-from service.storage import Storage, open_storage
+from autoragdoll.pipeline import samples
+from autoragdoll.service.app import create_app
+from autoragdoll.service.jobstore import JobStore, open_store
+from autoragdoll.service.settings import Settings
+from autoragdoll.service.storage import Storage, open_storage
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED_REDIS = ("127.0.0.1", 6379)
@@ -51,7 +51,7 @@ def code_snapshot() -> Path:
     """A private copy of the packages, made once per process and removed at exit."""
     root = Path(tempfile.mkdtemp(prefix="autoragdoll-code-"))
     for package in CODE_PACKAGES:
-        shutil.copytree(REPO / package, root / package,
+        shutil.copytree(REPO / package, root / "autoragdoll" / package,
                         ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     atexit.register(shutil.rmtree, root, True)
     return root
@@ -67,8 +67,8 @@ def run_snapshot_python(script: str, *args: str) -> None:
 
 _DIRECT_RUN = """
 import json, pathlib, sys
-from pipeline.options import PipelineOptions
-from pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 src, file_type, options, out = sys.argv[1:5]
 result = run_pipeline(MeshSource(pathlib.Path(src).read_bytes(), file_type),
                       PipelineOptions(**json.loads(options)))
@@ -100,7 +100,7 @@ def direct_artifacts(data: bytes, file_type: str,
 
 _CLI_RUN = """
 import sys
-from service.cli import main
+from autoragdoll.service.cli import main
 pairs = sys.argv[1:]
 codes = [main(["rig", pairs[i], "-o", pairs[i + 1]]) for i in range(0, len(pairs), 2)]
 sys.exit(max(codes))
@@ -201,14 +201,14 @@ def env_of(kwargs: dict[str, Any]) -> dict[str, str]:
 
 
 class Worker:
-    """``celery -A worker.celery_app worker --pool=prefork`` as a subprocess."""
+    """``celery -A autoragdoll.worker.celery_app worker --pool=prefork`` as a subprocess."""
 
     def __init__(self, kwargs: dict[str, Any], log_path: Path, concurrency: int = 1) -> None:
         self.kwargs, self.log_path, self.concurrency = kwargs, log_path, concurrency
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> Worker:
-        cmd = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker",
+        cmd = [sys.executable, "-m", "celery", "-A", "autoragdoll.worker.celery_app", "worker",
                "--pool=prefork", f"--concurrency={self.concurrency}", "-Q", self.kwargs["queue"],
                "--without-mingle", "--without-gossip", "--without-heartbeat", "--loglevel=INFO",
                "--hostname", f"{self.kwargs['queue']}-{secrets.token_hex(3)}@%h"]
@@ -245,7 +245,7 @@ class Worker:
 
 
 class ApiServer:
-    """``uvicorn --factory service.app:app_factory`` (or any command) as a subprocess."""
+    """``uvicorn --factory autoragdoll.service.app:app_factory`` (or any command) as a subprocess."""
 
     def __init__(self, kwargs: dict[str, Any], log_path: Path,
                  command: list[str] | None = None) -> None:
@@ -253,7 +253,7 @@ class ApiServer:
         self.kwargs = {**kwargs, "port": self.port}
         self.log_path = log_path
         self.command = command or [sys.executable, "-m", "uvicorn", "--factory",
-                                   "service.app:app_factory", "--host", "127.0.0.1",
+                                   "autoragdoll.service.app:app_factory", "--host", "127.0.0.1",
                                    "--port", str(self.port), "--log-level", "warning"]
         self.proc: subprocess.Popen[bytes] | None = None
 

@@ -10,11 +10,11 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from service.cli import main
+from autoragdoll.service.cli import main
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "autoragdoll.service.cli", *args], capture_output=True,
                           text=True, timeout=300, check=False)
 
 

@@ -15,8 +15,8 @@ from typing import Any
 
 import pytest
 
-from service.serve import add_serve_parser
-from service.settings import Settings
+from autoragdoll.service.serve import add_serve_parser
+from autoragdoll.service.settings import Settings
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "docker-compose.yml"
@@ -197,7 +197,7 @@ def test_worker_scales_out(services: dict[str, Any]) -> None:
     assert int(worker["deploy"]["replicas"]) >= 1
     assert worker["image"] == services["api"]["image"]
     cmd = worker["command"]
-    assert cmd[:4] == ["celery", "-A", "worker.celery_app", "worker"]
+    assert cmd[:4] == ["celery", "-A", "autoragdoll.worker.celery_app", "worker"]
     assert (REPO / "worker" / "celery_app.py").is_file()
     assert flag(cmd, "--pool") == "prefork" and flag(cmd, "--concurrency") == "1"
     assert "hostname" not in " ".join(cmd)  # default node name celery@$HOSTNAME, pinged below
@@ -217,4 +217,4 @@ def test_dockerfile_builds_one_image_for_api_and_worker() -> None:
     assert user not in ("root", "0")
     cmd = json.loads(next(ln for ln in lines if ln.startswith("CMD ")).removeprefix("CMD "))
     assert cmd[:2] == ["autoragdoll", "serve"]
-    assert 'autoragdoll = "service.cli:main"' in (REPO / "pyproject.toml").read_text()
+    assert 'autoragdoll = "autoragdoll.service.cli:main"' in (REPO / "pyproject.toml").read_text()

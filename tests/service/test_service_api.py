@@ -13,13 +13,13 @@ import pytest
 from fastapi.testclient import TestClient
 from service_stack import free_port, sample_bytes, settings_kwargs, submit
 
-from service.api.errors import ProblemError
-from service.api.routes.artifacts import parse_range
-from service.app import create_app
-from service.jobstore import JobRecord, new_job_id
-from service.openapi_dump import SPEC_PATH, current_spec, render
-from service.problems import PROBLEM_MEDIA_TYPE, problem_type
-from service.settings import Settings
+from autoragdoll.service.api.errors import ProblemError
+from autoragdoll.service.api.routes.artifacts import parse_range
+from autoragdoll.service.app import create_app
+from autoragdoll.service.jobstore import JobRecord, new_job_id
+from autoragdoll.service.openapi_dump import SPEC_PATH, current_spec, render
+from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, problem_type
+from autoragdoll.service.settings import Settings
 
 OBJ = sample_bytes("humanoid", segments=8)
 
@@ -328,16 +328,16 @@ def test_unsatisfiable_range_is_416(header: str) -> None:
 
 
 def test_openapi_spec_matches_committed_file() -> None:
-    """Regenerate with ``python -m service.openapi_dump`` when the API changes on purpose."""
-    assert SPEC_PATH.is_file(), "openapi/openapi.json missing: run python -m service.openapi_dump"
+    """Regenerate with ``python -m autoragdoll.service.openapi_dump`` when the API changes on purpose."""
+    assert SPEC_PATH.is_file(), "openapi/openapi.json missing: run python -m autoragdoll.service.openapi_dump"
     assert render(current_spec()) == SPEC_PATH.read_text(), (
-        "openapi/openapi.json is stale: run python -m service.openapi_dump")
+        "openapi/openapi.json is stale: run python -m autoragdoll.service.openapi_dump")
 
 
 @pytest.mark.parametrize("name", ["a\x00.obj", "a\n.obj", "..", ".", "", "x/y.obj", "C:\\x.obj",
                                   "a" * 300 + ".obj"])
 def test_filenames_with_path_parts_or_control_characters_are_refused(name: str) -> None:
-    from service.validation import InvalidUpload, check_filename
+    from autoragdoll.service.validation import InvalidUpload, check_filename
 
     with pytest.raises(InvalidUpload):
         check_filename(name)
@@ -345,8 +345,8 @@ def test_filenames_with_path_parts_or_control_characters_are_refused(name: str) 
 
 
 def test_glb_header_declared_length_is_checked() -> None:
-    from pipeline.errors import UnreadableMesh
-    from service.validation import check_gltf_header
+    from autoragdoll.pipeline.errors import UnreadableMesh
+    from autoragdoll.service.validation import check_gltf_header
 
     glb = _glb()
     padded = glb + b"\x00" * 4

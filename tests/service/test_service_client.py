@@ -9,8 +9,8 @@ from pathlib import Path
 
 from service_stack import Deployment, sample_bytes
 
-from service.client import MANIFEST_NAME, run_bulk, summary_table
-from service.serve import main as serve_main
+from autoragdoll.service.client import MANIFEST_NAME, run_bulk, summary_table
+from autoragdoll.service.serve import main as serve_main
 
 
 def test_bulk_submit_downloads_reruns_and_reports_failures(deployment: Deployment,

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from service_stack import FINAL, Deployment, direct_artifacts, sample_bytes, submit, wait_status
 
-from service.problems import PROBLEM_MEDIA_TYPE, problem_type
+from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, problem_type
 
 ARTIFACTS = {"rigged.glb", "ragdoll.json", "ragdoll.xml", "skeleton.json", "timings.json",
              "diagnostics.json"}

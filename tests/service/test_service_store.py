@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from service_stack import delete_prefix
 
-from service.jobstore import (
+from autoragdoll.service.jobstore import (
     CANCELED,
     QUEUED,
     RUNNING,
@@ -24,8 +24,8 @@ from service.jobstore import (
     SqliteJobStore,
     new_job_id,
 )
-from service.retention import sweep, sweep_orphans
-from service.storage import TEMP_PREFIX, LocalStorage
+from autoragdoll.service.retention import sweep, sweep_orphans
+from autoragdoll.service.storage import TEMP_PREFIX, LocalStorage
 
 CONTENDERS = 8
 ORPHAN_GRACE_S = 600.0

@@ -27,7 +27,7 @@ MESH = sample_bytes("humanoid", segments=8)
 
 def _serve(tmp: Path, data: Path, name: str, kwargs: dict[str, Any]) -> ApiServer:
     server = ApiServer(kwargs, tmp / f"{name}.log")
-    server.command = [sys.executable, "-m", "service.serve", "serve", "--port", str(server.port),
+    server.command = [sys.executable, "-m", "autoragdoll.service.serve", "serve", "--port", str(server.port),
                       "--data-dir", str(data)]
     return server.start()
 

@@ -22,9 +22,9 @@ from service_stack import (
     wait_status,
 )
 
-from service.jobstore import JobRecord, new_job_id
-from service.problems import problem_type
-from service.queue import JobQueue
+from autoragdoll.service.jobstore import JobRecord, new_job_id
+from autoragdoll.service.problems import problem_type
+from autoragdoll.service.queue import JobQueue
 
 ARTIFACTS = ["diagnostics.json", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
              "timings.json"]

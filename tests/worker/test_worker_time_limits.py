@@ -14,10 +14,18 @@ import pytest
 from celery.exceptions import TimeLimitExceeded
 from service_stack import FINAL, Stack, sample_bytes, submit, wait_status
 
-from service.jobstore import FAILED, QUEUED, RUNNING, SUCCEEDED, JobRecord, SqliteJobStore, new_job_id
-from service.problems import problem_type
-from service.settings import Settings
-from worker.runner import fail_unfinished
+from autoragdoll.service.jobstore import (
+    FAILED,
+    QUEUED,
+    RUNNING,
+    SUCCEEDED,
+    JobRecord,
+    SqliteJobStore,
+    new_job_id,
+)
+from autoragdoll.service.problems import problem_type
+from autoragdoll.service.settings import Settings
+from autoragdoll.worker.runner import fail_unfinished
 
 SOFT_LIMIT_S = 1.0
 HARD_LIMIT_S = 6.0
@@ -135,8 +143,8 @@ def test_error_outside_the_pipeline_fails_the_job_but_spares_finished_ones(
 def test_celery_config_follows_the_settings(tmp_path: Path, redis_url: str | None,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("AUTORAGDOLL_DATA_DIR", str(tmp_path))  # where importing the app writes
-    from service.queue import TASK_RUN_JOB, celery_config
-    from worker.tasks import run_job
+    from autoragdoll.service.queue import TASK_RUN_JOB, celery_config
+    from autoragdoll.worker.tasks import run_job
 
     settings = Settings(data_dir=tmp_path, redis_url=redis_url, soft_time_limit_s=7,
                         hard_time_limit_s=9, visibility_timeout_s=11, max_tasks_per_child=5)

@@ -8,12 +8,12 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Request, Response
 from fastapi.responses import StreamingResponse
 
-from service.api.deps import JobDep, SettingsDep, StorageDep
-from service.api.errors import ProblemError, problem_responses
-from service.api.routes.jobs import etag_matches
-from service.api.schemas import ARTIFACT_MEDIA_TYPES
-from service.jobstore import FAILED, SUCCEEDED, UNFINISHED
-from service.problems import problem
+from autoragdoll.service.api.deps import JobDep, SettingsDep, StorageDep
+from autoragdoll.service.api.errors import ProblemError, problem_responses
+from autoragdoll.service.api.routes.jobs import etag_matches
+from autoragdoll.service.api.schemas import ARTIFACT_MEDIA_TYPES
+from autoragdoll.service.jobstore import FAILED, SUCCEEDED, UNFINISHED
+from autoragdoll.service.problems import problem
 
 router = APIRouter(prefix="/v1/jobs/{job_id}/artifacts", tags=["artifacts"])
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")

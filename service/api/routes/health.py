@@ -7,10 +7,10 @@ from collections.abc import Callable
 from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 
-from service.api.deps import QueueDep, StorageDep, StoreDep
-from service.api.errors import ProblemError, problem_responses
-from service.api.schemas import Health
-from service.problems import problem
+from autoragdoll.service.api.deps import QueueDep, StorageDep, StoreDep
+from autoragdoll.service.api.errors import ProblemError, problem_responses
+from autoragdoll.service.api.schemas import Health
+from autoragdoll.service.problems import problem
 
 router = APIRouter(tags=["health"])
 

@@ -10,13 +10,21 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 
-from service.api.deps import JobDep, QueueDep, SettingsDep, StorageDep, StoreDep, load_job
-from service.api.errors import ProblemError, problem_responses
-from service.api.schemas import JobList, JobPublic, JobStatus, job_path, job_public
-from service.jobstore import CANCELED, FAILED, QUEUED, UNFINISHED, JobRecord, is_job_id, new_job_id
-from service.problems import problem, service_error
-from service.storage import input_name
-from service.validation import check_filename, check_mesh_upload, parse_options
+from autoragdoll.service.api.deps import JobDep, QueueDep, SettingsDep, StorageDep, StoreDep, load_job
+from autoragdoll.service.api.errors import ProblemError, problem_responses
+from autoragdoll.service.api.schemas import JobList, JobPublic, JobStatus, job_path, job_public
+from autoragdoll.service.jobstore import (
+    CANCELED,
+    FAILED,
+    QUEUED,
+    UNFINISHED,
+    JobRecord,
+    is_job_id,
+    new_job_id,
+)
+from autoragdoll.service.problems import problem, service_error
+from autoragdoll.service.storage import input_name
+from autoragdoll.service.validation import check_filename, check_mesh_upload, parse_options
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 log = logging.getLogger(__name__)
@@ -83,7 +91,7 @@ def _accept(job: JobRecord, data: bytes, store: StoreDep, storage: StorageDep, q
     """Store the input, record the job, enqueue it; a job that cannot be enqueued fails.
 
     When the record cannot be written the input is deleted again (the orphan sweep of
-    :mod:`service.retention` catches what a crash between the two steps leaves)."""
+    :mod:`autoragdoll.service.retention` catches what a crash between the two steps leaves)."""
     storage.put(job.id, input_name(job.file_type), data)
     try:
         store.create(job)
