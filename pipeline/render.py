@@ -697,8 +697,7 @@ def result_scenes(result: PipelineResult) -> dict[str, Scene]:
                                               title="vertex joints (bone segments)",
                                               names=result.skeleton.names),
     }
-    if result.ragdoll is not None:
-        scenes["bodies"] = bodies_scene(mesh, proj, result.ragdoll, whole)
+    scenes["bodies"] = bodies_scene(mesh, proj, result.ragdoll, whole)
     return scenes
 
 
@@ -706,7 +705,7 @@ def render_all(result: PipelineResult, outdir: Path, *, png: bool = False) -> li
     """Write every stage picture of a run as ``<stage>.svg`` (and ``.png``) into ``outdir``.
 
     Writes silhouette, triangulation, chordal_axis, skeleton, decomposition,
-    joint_segments and, when the run made a ragdoll, bodies. Returns the paths written.
+    joint_segments and bodies. Returns the paths written.
     """
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)

@@ -7,10 +7,11 @@ Every stage is a pure function from some of these to a new one. Shapes are given
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -19,6 +20,11 @@ BoolA = NDArray[np.bool_]
 # Triangle classes of the constrained Delaunay triangulation (by count of outline edges).
 JUNCTION, SLEEVE, TERMINAL, ISOLATED = 0, 1, 2, 3
 TRIANGLE_CLASS_NAMES = ("junction", "sleeve", "terminal", "isolated")
+
+# Rigid body shape kinds (see Body.size) and loop-constraint kinds (see LoopConstraint).
+ShapeKind = Literal["ellipsoid", "capsule", "box", "sphere"]
+SHAPE_KINDS: tuple[ShapeKind, ...] = ("ellipsoid", "capsule", "box", "sphere")
+LoopKind = Literal["point", "fixed"]
 
 
 def frozen_array(a: Any, dtype: Any = None) -> Any:
@@ -231,6 +237,17 @@ class SkinWeights:
 
 
 @dataclass(frozen=True, slots=True)
+class ContactFriction:
+    """Friction of contacts: Coulomb ``sliding`` coefficient; ``torsional`` and ``rolling``
+    are lengths (m), the lever arm at which the normal force resists spinning and rolling
+    (MuJoCo's condim 6 coefficients, Bullet's spinning and rolling friction)."""
+
+    sliding: float
+    torsional: float
+    rolling: float
+
+
+@dataclass(frozen=True, slots=True)
 class Body:
     """One rigid body in bind pose, world frame.
 
@@ -239,12 +256,16 @@ class Body:
         half_extents (3,), sphere (radius,)
     position : (3,) float64, centre of mass
     rotation : (4,) float64 quaternion [x, y, z, w], local -> world
-    inertia : (3,) float64 principal moments in the local frame
+    mass : kg
+    inertia : (3,) float64 principal moments in the local frame (kg m^2)
+    linear_damping, angular_damping : fraction of velocity removed per second (Bullet's
+        setDamping convention, v *= (1 - d) ** dt); the rate form is -ln(1 - d) (1/s)
+    friction : the body's contact friction (engines combining two bodies take the larger)
     """
 
     name: str
     joint: int
-    shape: str
+    shape: ShapeKind
     size: F64
     position: F64
     rotation: F64
@@ -252,19 +273,38 @@ class Body:
     inertia: F64
     linear_damping: float
     angular_damping: float
+    friction: ContactFriction
+
+    @property
+    def axes(self) -> F64:
+        """(3, 3) rotation matrix (columns: local X, Y, Z in world)."""
+        return np.asarray(Rotation.from_quat(self.rotation).as_matrix(), np.float64)
 
 
 @dataclass(frozen=True, slots=True)
 class Constraint:
-    """Cone-twist constraint between two bodies (indices into Ragdoll.bodies)."""
+    """Cone-twist constraint between two bodies (indices into Ragdoll.bodies).
+
+    pivot : (3,) float64 world point
+    twist_axis : (3,) float64 unit world axis (along the child's bone)
+    swing_axis1 : (3,) float64 unit, the child body's local X made normal to the twist
+        axis (its local Z, then Y, when X is nearly parallel to it)
+    swing_axis2 : (3,) float64 unit, twist_axis x swing_axis1
+    swing_span1, swing_span2, twist_span : half ranges (radians) of the rotation about
+        swing_axis1, swing_axis2 and twist_axis
+    friction_torque : Coulomb friction torque (N m) about each of its axes
+    """
 
     parent: int
     child: int
     pivot: F64
     twist_axis: F64
+    swing_axis1: F64
+    swing_axis2: F64
     swing_span1: float
     swing_span2: float
     twist_span: float
+    friction_torque: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -279,13 +319,17 @@ class LoopConstraint:
     body1: int
     body2: int
     pivot: F64
-    kind: str = "point"
+    kind: LoopKind = "point"
 
 
 @dataclass(frozen=True, slots=True)
 class Ragdoll:
-    """Rigid bodies, joints and the pairs whose collisions are off.
+    """Rigid bodies, joints, the pairs whose collisions are off, and the world they live in.
 
+    up : (3,) float64 unit up vector
+    gravity : float, acceleration (m/s^2) along -up
+    vertical_span : (lowest, highest) body point along up at bind pose (m)
+    friction : model-wide contact friction (the floor's; each body's own is at least this)
     loops : point and fixed constraints beside the tree of ``constraints`` (see LoopConstraint)
     """
 
@@ -294,6 +338,9 @@ class Ragdoll:
     disabled_collisions: tuple[tuple[int, int], ...]
     root: int
     up: F64
+    gravity: float
+    vertical_span: tuple[float, float]
+    friction: ContactFriction
     diagnostics: dict[str, Any] = field(default_factory=dict)
     loops: tuple[LoopConstraint, ...] = ()
 
@@ -310,8 +357,8 @@ class PipelineResult:
     curve: CurveSkeleton
     decomposition: Decomposition
     skeleton: Skeleton
-    skin: SkinWeights | None
-    ragdoll: Ragdoll | None
+    skin: SkinWeights
+    ragdoll: Ragdoll
     artifacts: dict[str, bytes]
     timings: dict[str, Any]
     diagnostics: dict[str, Any]

@@ -358,22 +358,9 @@ def _capsule(radius: float, half_height: float, axis: int) -> tuple[dict[str, An
     return shape, np.asarray(turn[axis], np.float64)
 
 
-def constraint_frame(doll: Ragdoll, c: Constraint) -> F64:
-    """(3, 3) world axes of a constraint: columns twist, swing axis 1, swing axis 2.
-
-    Swing axis 1 is the child body's local X made normal to the twist (its local Z, then Y,
-    when X is nearly parallel), swing axis 2 = twist x swing axis 1: the convention of
-    :func:`autoragdoll.pipeline.ragdoll.swing_axes`.
-    """
-    twist = np.asarray(c.twist_axis, np.float64)
-    twist = twist / np.linalg.norm(twist)
-    axes = _matrix_of_quat(np.asarray(doll.bodies[c.child].rotation, np.float64))
-    for k in (0, 2, 1):
-        v = axes[:, k] - (axes[:, k] @ twist) * twist
-        if np.linalg.norm(v) > 0.3:
-            s1 = v / np.linalg.norm(v)
-            return np.column_stack([twist, s1, np.cross(twist, s1)])
-    raise ValueError("constraint has no swing axis normal to its twist axis")
+def constraint_frame(c: Constraint) -> F64:
+    """(3, 3) world axes of a constraint: columns twist, swing axis 1, swing axis 2."""
+    return np.column_stack([np.asarray(c.twist_axis, np.float64), c.swing_axis1, c.swing_axis2])
 
 
 @dataclass(frozen=True, slots=True)
@@ -445,7 +432,7 @@ def _add_joint(doc: _Document, doll: Ragdoll, c: Constraint, k: int, rot: F64,
                poses: list[_Pose], body_nodes: list[int]) -> dict[str, Any]:
     """Attachment nodes under both bodies, linked by joint ``k``; return its description."""
     names = (doll.bodies[c.parent].name, doll.bodies[c.child].name)
-    _link(doc, k, rot @ constraint_frame(doll, c), rot @ np.asarray(c.pivot, np.float64),
+    _link(doc, k, rot @ constraint_frame(c), rot @ np.asarray(c.pivot, np.float64),
           (c.parent, c.child), (f"joint_{names[1]}_in_{names[0]}", f"joint_{names[1]}_in_{names[1]}"),
           poses, body_nodes)
     spans = (c.twist_span, c.swing_span1, c.swing_span2)

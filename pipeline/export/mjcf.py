@@ -30,18 +30,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from autoragdoll.pipeline.ragdoll import (
-    GRAVITY,
-    ROLLING_FRICTION_SHARE,
-    SLIDING_FRICTION,
-    TORSIONAL_FRICTION_SHARE,
-    body_axes,
-    contact_friction,
-    joint_friction,
-    swing_axes,
-    vertical_span,
-)
-from autoragdoll.pipeline.results import F64, Body, Constraint, Ragdoll, Skeleton
+from autoragdoll.pipeline.results import F64, Body, Constraint, ContactFriction, Ragdoll, Skeleton
 
 MAX_TIMESTEP = 0.001
 # Height (m) of a person, the size MAX_TIMESTEP is chosen for.
@@ -56,6 +45,8 @@ CONTACT_STEPS = 6
 # Contact impedance: stiffer than MuJoCo's default (0.9 0.95) so landings sink in less.
 SOLIMP = "0.95 0.99 0.001"
 DIGITS = 6
+# Lengths (m) are taken as at least this in time steps and clearances (degenerate models).
+MIN_LENGTH = 1e-9
 # Contact solver: elliptic friction cones, friction constraints this much stiffer than normal
 # ones, and noslip passes, so resting contacts stick as Coulomb friction in rigid-body
 # engines does (MuJoCo's soft contacts otherwise creep).
@@ -68,16 +59,17 @@ def to_mjcf(doll: Ragdoll, skel: Skeleton) -> bytes:
     up = np.asarray(doll.up, np.float64)
     root = ET.Element("mujoco", model="autoragdoll")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-    ET.SubElement(root, "option", timestep=_f(_timestep(doll)), gravity=_v(-GRAVITY * up),
+    ET.SubElement(root, "option", timestep=_f(_timestep(doll)), gravity=_v(-doll.gravity * up),
                   integrator="implicitfast", cone="elliptic", impratio=_f(IMPRATIO),
                   noslip_iterations=str(NOSLIP_ITERATIONS))
     default = ET.SubElement(root, "default")
-    ET.SubElement(default, "geom", condim="6", friction=_friction(doll), solref=_v(_contact_solref(doll)),
+    ET.SubElement(default, "geom", condim="6", friction=_friction(doll.friction),
+                  solref=_v(_contact_solref(doll)),
                   solimp=SOLIMP)
     ET.SubElement(default, "joint", solreflimit=_v(_contact_solref(doll)), solimplimit=SOLIMP)
     world = ET.SubElement(root, "worldbody")
-    low, high = vertical_span(doll)
-    floor_h = low - FLOOR_CLEARANCE * max(high - low, 1e-9)
+    low, high = doll.vertical_span
+    floor_h = low - FLOOR_CLEARANCE * max(high - low, MIN_LENGTH)
     ET.SubElement(world, "geom", name="floor", type="plane", size="0 0 1", pos=_v(floor_h * up),
                   zaxis=_v(up))
     by_child = {c.child: c for c in doll.constraints}
@@ -123,24 +115,22 @@ def _add_body(parent_el: ET.Element, doll: Ragdoll, i: int, parent_origin: F64,
     ET.SubElement(el, "inertial", pos=_v(centre), quat=_v(q), mass=_f(body.mass),
                   diaginertia=_v(body.inertia))
     ET.SubElement(el, "geom", {"name": body.name, **_geom(body, centre, q),
-                               "friction": _body_friction(doll, body)})
+                               "friction": _friction(body.friction)})
     for k in children.get(i, []):
         _add_body(el, doll, k, origin, by_child, children)
 
 
 def _add_hinges(el: ET.Element, doll: Ragdoll, c: Constraint, origin: F64) -> None:
     child = doll.bodies[c.child]
-    s1, s2 = swing_axes(doll, c)
     inertia = _subtree_inertia(doll, c.child, origin)
     rate = -math.log(1.0 - child.angular_damping)
-    friction = joint_friction(doll, c)
-    axes = (("twist", c.twist_axis, c.twist_span), ("swing1", s1, c.swing_span1),
-            ("swing2", s2, c.swing_span2))
+    axes = (("twist", c.twist_axis, c.twist_span), ("swing1", c.swing_axis1, c.swing_span1),
+            ("swing2", c.swing_axis2, c.swing_span2))
     for tag, axis, span in axes:
         ET.SubElement(
             el, "joint", name=f"{child.name}_{tag}", type="hinge", pos="0 0 0", axis=_v(axis),
             range=f"{_f(-span)} {_f(span)}", limited="true", damping=_f(rate * inertia),
-            armature=_f(ARMATURE_SHARE * inertia), frictionloss=_f(friction),
+            armature=_f(ARMATURE_SHARE * inertia), frictionloss=_f(c.friction_torque),
         )
 
 
@@ -177,7 +167,7 @@ def _subtree_inertia(doll: Ragdoll, index: int, pivot: F64) -> float:
 def _geom(body: Body, centre: F64, q: F64) -> dict[str, str]:
     s = np.asarray(body.size, np.float64)
     if body.shape == "capsule":
-        y = body_axes(body)[:, 1] * float(s[1])
+        y = body.axes[:, 1] * float(s[1])
         return {"type": "capsule", "size": _f(s[0]), "fromto": _v(np.concatenate([centre - y, centre + y]))}
     if body.shape == "sphere":
         return {"type": "sphere", "size": _f(s[0]), "pos": _v(centre)}
@@ -192,21 +182,15 @@ def _timestep(doll: Ragdoll) -> float:
     CONTACT_STEPS, land) the way a person does.
     """
     length = min(2.0 * float(np.max(b.size)) for b in doll.bodies)
-    low, high = vertical_span(doll)
-    cap = MAX_TIMESTEP * math.sqrt(max(high - low, 1e-9) / REFERENCE_HEIGHT)
-    return min(cap, TIMESTEP_SHARE * math.sqrt(max(length, 1e-9) / GRAVITY))
+    low, high = doll.vertical_span
+    cap = MAX_TIMESTEP * math.sqrt(max(high - low, MIN_LENGTH) / REFERENCE_HEIGHT)
+    return min(cap, TIMESTEP_SHARE * math.sqrt(max(length, MIN_LENGTH) / doll.gravity))
 
 
-def _friction(doll: Ragdoll) -> str:
-    """The floor's friction: ragdoll.json's model-wide part (MuJoCo takes the larger per pair)."""
-    low, high = vertical_span(doll)
-    h = max(high - low, 1e-9)
-    return _v([SLIDING_FRICTION, TORSIONAL_FRICTION_SHARE * h, ROLLING_FRICTION_SHARE * h])
-
-
-def _body_friction(doll: Ragdoll, body: Body) -> str:
-    """A body geom's sliding, torsional and rolling friction, as in ragdoll.json."""
-    return _v(contact_friction(doll, body))
+def _friction(f: ContactFriction) -> str:
+    """MuJoCo's sliding, torsional and rolling friction (it takes the larger per pair): the
+    model-wide one on the default geom (the floor's), each body's own on its geom."""
+    return _v([f.sliding, f.torsional, f.rolling])
 
 
 def _contact_solref(doll: Ragdoll) -> tuple[float, float]:

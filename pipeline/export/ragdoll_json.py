@@ -1,4 +1,7 @@
-"""ragdoll.json: the engine-neutral ragdoll document (schema: openapi/ragdoll.schema.json)."""
+"""ragdoll.json: the engine-neutral ragdoll document (schema: openapi/ragdoll.schema.json).
+
+A pure serialiser: every value is the :class:`Ragdoll` result's own, rounded.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from autoragdoll.pipeline.ragdoll import GRAVITY, contact_friction, joint_friction, swing_axes
 from autoragdoll.pipeline.results import Body, Constraint, LoopConstraint, Ragdoll, Skeleton
 
 FORMAT = "autoragdoll.ragdoll"
@@ -31,11 +33,11 @@ def document(doll: Ragdoll, skel: Skeleton) -> dict[str, Any]:
         "version": VERSION,
         "units": {"length": "m", "mass": "kg", "time": "s", "angle": "rad"},
         "up_axis": _vec(up),
-        "gravity": _vec(-GRAVITY * up),
+        "gravity": _vec(-doll.gravity * up),
         "root": names[doll.root],
         "damping_model": "bullet_fraction_per_second",
-        "bodies": [_body(doll, b, skel) for b in doll.bodies],
-        "constraints": [_constraint(doll, c, names) for c in doll.constraints],
+        "bodies": [_body(b, skel) for b in doll.bodies],
+        "constraints": [_constraint(c, names) for c in doll.constraints],
         **loops,
         "disabled_collisions": [[names[a], names[b]] for a, b in doll.disabled_collisions],
     }
@@ -71,8 +73,8 @@ def _shape(b: Body) -> dict[str, Any]:
     raise ValueError(f"unknown body shape {b.shape!r}")
 
 
-def _body(doll: Ragdoll, b: Body, skel: Skeleton) -> dict[str, Any]:
-    sliding, torsional, rolling = contact_friction(doll, b)
+def _body(b: Body, skel: Skeleton) -> dict[str, Any]:
+    f = b.friction
     return {
         "name": b.name,
         "bone": skel.names[b.joint],
@@ -83,23 +85,22 @@ def _body(doll: Ragdoll, b: Body, skel: Skeleton) -> dict[str, Any]:
         "inertia": _vec(b.inertia),
         "linear_damping": _num(b.linear_damping),
         "angular_damping": _num(b.angular_damping),
-        "friction": {"sliding": _num(sliding), "torsional": _num(torsional),
-                     "rolling": _num(rolling)},
+        "friction": {"sliding": _num(f.sliding), "torsional": _num(f.torsional),
+                     "rolling": _num(f.rolling)},
     }
 
 
-def _constraint(doll: Ragdoll, c: Constraint, names: list[str]) -> dict[str, Any]:
-    s1, s2 = swing_axes(doll, c)
+def _constraint(c: Constraint, names: list[str]) -> dict[str, Any]:
     return {
         "type": "cone_twist",
         "parent": names[c.parent],
         "child": names[c.child],
         "pivot": _vec(c.pivot),
         "twist_axis": _vec(c.twist_axis),
-        "swing_axis1": _vec(s1),
-        "swing_axis2": _vec(s2),
+        "swing_axis1": _vec(c.swing_axis1),
+        "swing_axis2": _vec(c.swing_axis2),
         "swing_span1": _num(c.swing_span1),
         "swing_span2": _num(c.swing_span2),
         "twist_span": _num(c.twist_span),
-        "friction_torque": _num(joint_friction(doll, c)),
+        "friction_torque": _num(c.friction_torque),
     }

@@ -19,13 +19,24 @@ from scipy.spatial.transform import Rotation
 from autoragdoll.pipeline import samples, skinning
 from autoragdoll.pipeline.export import gltf
 from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.results import Body, Constraint, Mesh, Ragdoll, Skeleton, SkinWeights, frozen_array
+from autoragdoll.pipeline.ragdoll import swing_axes
+from autoragdoll.pipeline.results import (
+    Body,
+    Constraint,
+    ContactFriction,
+    Mesh,
+    Ragdoll,
+    Skeleton,
+    SkinWeights,
+    frozen_array,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 VALIDATOR_SCRIPT = REPO / "tests" / "pipeline" / "validate_gltf.mjs"
 VALIDATOR_PACKAGE = REPO / "node_modules" / "gltf-validator"
 OPTIONS = PipelineOptions()
 SHAPES = ("capsule", "ellipsoid", "box", "sphere")
+FRICTION = ContactFriction(0.9, 0.01, 0.01)
 
 
 # ---------------------------------------------------------------- validator
@@ -92,18 +103,21 @@ def hand_ragdoll(skel: Skeleton) -> Ragdoll:
             name=skel.names[j], joint=j, shape=shape, size=frozen_array(size),
             position=frozen_array(pos[j] + 0.5 * bone), rotation=frozen_array(rot.as_quat()),
             mass=mass, inertia=frozen_array([0.1 * mass, 0.05 * mass, 0.1 * mass]),
-            linear_damping=0.05, angular_damping=0.1))
+            linear_damping=0.05, angular_damping=0.1, friction=FRICTION))
         up = int(parents[j])
         while up >= 0 and up not in index:
             up = int(parents[up])
         if up >= 0:
+            s1, s2 = swing_axes(bodies[-1].axes, bone / length)
             constraints.append(Constraint(
                 parent=index[up], child=i, pivot=frozen_array(pos[j]),
-                twist_axis=frozen_array(bone / length), swing_span1=0.5 + 0.01 * i,
-                swing_span2=0.7, twist_span=0.3))
+                twist_axis=frozen_array(bone / length), swing_axis1=frozen_array(s1),
+                swing_axis2=frozen_array(s2), swing_span1=0.5 + 0.01 * i,
+                swing_span2=0.7, twist_span=0.3, friction_torque=0.2))
     disabled = ((0, len(bodies) - 1),) if len(bodies) > 2 else ()
     return Ragdoll(bodies=tuple(bodies), constraints=tuple(constraints),
-                   disabled_collisions=disabled, root=0, up=frozen_array([0.0, 1.0, 0.0]))
+                   disabled_collisions=disabled, root=0, up=frozen_array([0.0, 1.0, 0.0]),
+                   gravity=9.81, vertical_span=(0.0, 1.8), friction=FRICTION)
 
 
 @cache
@@ -502,6 +516,5 @@ def test_real_ragdoll_stage_exports_clean(tmp_path: Path) -> None:
              if "joint" in ((n.extensions or {}).get("KHR_physics_rigid_bodies") or {})]
     world = world_matrices(doc)
     for i, c in zip(frame, doll.constraints, strict=True):
-        s1, s2 = ragdoll.swing_axes(doll, c)
-        np.testing.assert_allclose(world[i][:3, 1], s1, atol=1e-9)
-        np.testing.assert_allclose(world[i][:3, 2], s2, atol=1e-9)
+        np.testing.assert_allclose(world[i][:3, 1], c.swing_axis1, atol=1e-9)
+        np.testing.assert_allclose(world[i][:3, 2], c.swing_axis2, atol=1e-9)

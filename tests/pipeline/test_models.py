@@ -65,7 +65,6 @@ def test_camel_rigs_the_same_in_file_units_and_in_metres() -> None:
     raw = run_pipeline(MeshSource(path.read_bytes(), "obj"), PipelineOptions())
     assert np.allclose(raw.skeleton.positions * scale, metres.skeleton.positions, rtol=0, atol=1e-9)
     assert np.array_equal(raw.skeleton.vertex_joint, metres.skeleton.vertex_joint)
-    assert raw.ragdoll is not None and metres.ragdoll is not None
     for a, b in zip(raw.ragdoll.bodies, metres.ragdoll.bodies, strict=True):
         assert a.name == b.name
         assert np.allclose(np.asarray(a.size) * scale, b.size, rtol=1e-6)

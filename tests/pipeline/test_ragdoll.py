@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from autoragdoll.pipeline import ragdoll, samples
 from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.results import Body, Mesh, Ragdoll, Skeleton, frozen_array
+from autoragdoll.pipeline.ragdoll import assemble, physics, separate
+from autoragdoll.pipeline.results import Body, ContactFriction, Mesh, Ragdoll, Skeleton, frozen_array
 
 SAMPLES = ("humanoid", "quadruped", "octopus")
 SHAPES = ("capsule", "ellipsoid", "box")
@@ -37,7 +38,7 @@ def _body(shape: str, size: list[float], pos: list[float], quat: list[float] | N
     return Body(name="b", joint=0, shape=shape, size=frozen_array(size, np.float64),
                 position=frozen_array(pos, np.float64), rotation=frozen_array(q, np.float64),
                 mass=1.0, inertia=frozen_array([1.0, 1.0, 1.0]), linear_damping=0.0,
-                angular_damping=0.0)
+                angular_damping=0.0, friction=ContactFriction(0.9, 0.0, 0.0))
 
 
 @pytest.mark.parametrize("shape", SHAPES)
@@ -49,7 +50,7 @@ def test_one_body_per_segment_with_valid_frames(name: str, shape: str) -> None:
     for b in doll.bodies:
         q = np.asarray(b.rotation)
         assert abs(np.linalg.norm(q) - 1.0) < 1e-9 and q[3] >= 0.0
-        assert np.linalg.det(ragdoll.body_axes(b)) == pytest.approx(1.0)
+        assert np.linalg.det(b.axes) == pytest.approx(1.0)
         assert np.all(np.asarray(b.size) > 0.0) and b.mass > 0.0 and np.all(np.asarray(b.inertia) > 0)
         lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
         assert np.all(b.position >= lo) and np.all(b.position <= hi)
@@ -72,14 +73,14 @@ def test_nonadjacent_bodies_do_not_overlap(name: str, shape: str) -> None:
 @pytest.mark.parametrize("name", SAMPLES)
 def test_bodies_cover_the_rigged_vertices(name: str, shape: str) -> None:
     mesh, skel = _case(name)
-    assert ragdoll.coverage(mesh, skel, _doll(name, shape)) >= MIN_COVERAGE
+    assert ragdoll.coverage(mesh, _doll(name, shape)) >= MIN_COVERAGE
 
 
 @pytest.mark.parametrize("segments", [12, 40])
 def test_coarse_and_fine_meshes_still_fit(segments: int) -> None:
     mesh, skel = _case("humanoid", segments)
     doll = _doll("humanoid", "capsule", segments)
-    assert ragdoll.coverage(mesh, skel, doll) >= MIN_COVERAGE
+    assert ragdoll.coverage(mesh, doll) >= MIN_COVERAGE
     assert doll.diagnostics["max_overlap_nonadjacent"] <= MAX_NONADJACENT_OVERLAP
 
 
@@ -97,18 +98,21 @@ def test_overlap_ratio_measures_shared_volume() -> None:
                                         ("box", [0.3, 0.6, 0.2]), ("sphere", [0.4])])
 def test_surface_level_volume_and_inertia_agree(shape: str, size: list[float]) -> None:
     s = np.array(size)
-    surface = ragdoll.surface_points(shape, s)
-    assert np.allclose(ragdoll.level(shape, s, surface), 1.0, atol=1e-9)
+    solid = ragdoll.shape_of(shape)
+    surface = solid.surface_points(s)
+    assert np.allclose(solid.level(s, surface), 1.0, atol=1e-9)
     rng = np.random.default_rng(1)
     box = np.array([s[0], s[0] + s[1], s[0]]) if shape == "capsule" else np.broadcast_to(s, (3,))
     pts = (rng.random((200000, 3)) * 2 - 1) * box
-    inside = pts[ragdoll.level(shape, s, pts) <= 1.0]
-    assert ragdoll.volume(shape, s) == pytest.approx(len(inside) / len(pts) * 8 * np.prod(box), rel=0.02)
+    inside = pts[solid.level(s, pts) <= 1.0]
+    assert solid.volume(s) == pytest.approx(len(inside) / len(pts) * 8 * np.prod(box), rel=0.02)
     mc = np.array([(inside[:, [1, 2]] ** 2).sum(1).mean(), (inside[:, [0, 2]] ** 2).sum(1).mean(),
                    (inside[:, [0, 1]] ** 2).sum(1).mean()])
-    assert np.allclose(ragdoll.principal_inertia(shape, s, 1.0), mc, rtol=0.03)
-    inner = ragdoll.sample_inside(shape, s, 5000, rng)
-    assert np.all(ragdoll.level(shape, s, inner) <= 1.0 + 1e-9)
+    assert np.allclose(solid.principal_inertia(s, 1.0), mc, rtol=0.03)
+    inner = solid.sample_inside(s, 5000, rng)
+    assert np.all(solid.level(s, inner) <= 1.0 + 1e-9)
+    assert np.all(np.linalg.norm(surface, axis=1) <= solid.radius(s) + 1e-9)
+    assert np.linalg.norm(surface, axis=1).max() == pytest.approx(solid.radius(s), rel=0.01)
 
 
 def test_mass_follows_density_or_total_mass() -> None:
@@ -126,7 +130,7 @@ def test_mass_follows_density_or_total_mass() -> None:
     assert np.allclose(m0 / m0.sum(), [b.mass / sum(h.mass for h in heavy.bodies)
                                        for b in heavy.bodies])
     for b in default.bodies:
-        assert np.allclose(b.inertia, ragdoll.principal_inertia(b.shape, b.size, b.mass))
+        assert np.allclose(b.inertia, ragdoll.shape_of(b.shape).principal_inertia(b.size, b.mass))
 
 
 def test_small_bodies_are_damped_more() -> None:
@@ -141,7 +145,7 @@ def test_small_bodies_are_damped_more() -> None:
     assert np.all(np.diff(values, axis=0) <= 0.0) and values[0, 1] > 0.9 and values[-1, 1] < 0.5
     # Unclamped, the angular rate times the body's time constant sqrt(L/g) is one fixed gain:
     # every body swings with the same damping ratio.
-    free = values[:, 1] < ragdoll.MAX_DAMPING
+    free = values[:, 1] < physics.MAX_DAMPING
     gain = -np.log(1.0 - values[free, 1]) * np.sqrt(lengths[free] / ragdoll.GRAVITY)
     assert free.sum() > 5 and np.allclose(gain, gain[0])
 
@@ -158,11 +162,12 @@ def test_constraints_join_the_body_tree_at_joints(name: str) -> None:
         assert np.allclose(c.pivot, skel.positions[child.joint])
         assert np.linalg.norm(c.twist_axis) == pytest.approx(1.0)
         assert np.dot(c.twist_axis, child.position - c.pivot) > 0.0
-        s1, s2 = ragdoll.swing_axes(doll, c)
-        frame = np.stack([c.twist_axis, s1, s2])
+        s1, s2 = ragdoll.swing_axes(child.axes, c.twist_axis)
+        assert np.allclose(c.swing_axis1, s1) and np.allclose(c.swing_axis2, s2)
+        frame = np.stack([c.twist_axis, c.swing_axis1, c.swing_axis2])
         assert np.allclose(frame @ frame.T, np.eye(3), atol=1e-9)
         for span in (c.swing_span1, c.swing_span2):
-            assert ragdoll.SWING_MIN <= span <= ragdoll.SWING_MAX
+            assert assemble.SWING_MIN <= span <= assemble.SWING_MAX
         assert c.twist_span == pytest.approx(math.radians(45.0))
 
 
@@ -191,18 +196,55 @@ def test_rotation_is_deterministic_and_right_handed() -> None:
         assert np.allclose(np.cross(r[:, 0], r[:, 1]), r[:, 2])
 
 
-
 def test_regrowth_wins_back_coverage_and_keeps_bodies_apart(monkeypatch: pytest.MonkeyPatch) -> None:
     s = samples.make("akimbo")
     mesh, skel = samples.to_mesh(s), samples.true_skeleton(s)
-    monkeypatch.setattr(ragdoll, "MAX_WELDS", 0)  # no weld may stand in for the regrowth
+    monkeypatch.setattr(separate, "MAX_WELDS", 0)  # no weld may stand in for the regrowth
     doll = ragdoll.run(mesh, skel, options=PipelineOptions())
     with monkeypatch.context() as m:
-        m.setattr(ragdoll, "_regrow", lambda *args: None)
+        m.setattr(separate, "_regrow", lambda *args: None)
         cut = ragdoll.run(mesh, skel, options=PipelineOptions())
-    assert ragdoll.coverage(mesh, skel, doll) > ragdoll.coverage(mesh, skel, cut)
+    assert ragdoll.coverage(mesh, doll) > ragdoll.coverage(mesh, cut)
     adjacent = ragdoll.adjacent_pairs(doll)
     n = len(doll.bodies)
     worst = max(ragdoll.overlap_ratio(doll.bodies[a], doll.bodies[b], samples=2000)
                 for a in range(n) for b in range(a + 1, n) if (a, b) not in adjacent)
     assert worst <= 0.01
+
+
+@pytest.mark.parametrize("name", SAMPLES)
+def test_the_result_carries_its_physics(name: str) -> None:
+    """Gravity, friction and the vertical span are the ragdoll's own, consistent with its bodies."""
+    doll = _doll(name, "capsule")
+    assert doll.gravity == physics.GRAVITY
+    up = np.asarray(doll.up)
+    low = min(float(b.position @ up) - ragdoll.shape_of(b.shape).support(b.size, b.axes.T @ up)
+              for b in doll.bodies)
+    high = max(float(b.position @ up) + ragdoll.shape_of(b.shape).support(b.size, b.axes.T @ up)
+               for b in doll.bodies)
+    assert doll.vertical_span == pytest.approx((low, high))
+    height = high - low
+    assert doll.friction.torsional == pytest.approx(physics.TORSIONAL_FRICTION_SHARE * height)
+    for b in doll.bodies:
+        assert b.friction.sliding == doll.friction.sliding
+        assert b.friction.rolling >= doll.friction.rolling
+        assert b.friction.torsional >= doll.friction.torsional
+    masses = {i: b.mass for i, b in enumerate(doll.bodies)}
+    for c in doll.constraints:
+        # the child side's gravity torque about the pivot, a tenth of it as friction
+        below, grew = {c.child}, True
+        while grew:
+            grew = False
+            for k in doll.constraints:
+                if k.parent in below and k.child not in below:
+                    below.add(k.child)
+                    grew = True
+        torque = physics.GRAVITY * sum(masses[k] * np.linalg.norm(doll.bodies[k].position - c.pivot)
+                                       for k in below)
+        assert c.friction_torque == pytest.approx(physics.JOINT_FRICTION_SHARE * torque)
+        assert c.friction_torque > 0.0
+
+
+def test_unknown_shape_kind_is_named() -> None:
+    with pytest.raises(ValueError, match="ellipsoid, capsule, box, sphere"):
+        ragdoll.shape_of("cylinder")

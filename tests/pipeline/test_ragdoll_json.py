@@ -15,6 +15,7 @@ import pytest
 from autoragdoll.pipeline import ragdoll, samples
 from autoragdoll.pipeline.export import mjcf, ragdoll_json
 from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.ragdoll import physics
 from autoragdoll.pipeline.results import Ragdoll, Skeleton
 
 SCHEMA = Path(__file__).resolve().parents[2] / "openapi" / "ragdoll.schema.json"
@@ -45,7 +46,7 @@ def test_document_validates_and_matches_the_ragdoll(name: str, shape: str) -> No
     doc = _doc(name, shape)
     jsonschema.Draft202012Validator(json.loads(SCHEMA.read_text())).validate(doc)
     assert doc["units"] == {"length": "m", "mass": "kg", "time": "s", "angle": "rad"}
-    assert np.allclose(doc["gravity"], -9.81 * np.asarray(skel.up))
+    assert np.allclose(doc["gravity"], -doll.gravity * np.asarray(skel.up))
     names = [b["name"] for b in doc["bodies"]]
     assert len(set(names)) == len(names) and doc["root"] == names[doll.root]
     for b, body in zip(doc["bodies"], doll.bodies, strict=True):
@@ -60,7 +61,9 @@ def test_document_validates_and_matches_the_ragdoll(name: str, shape: str) -> No
         assert np.allclose(frame @ frame.T, np.eye(3), atol=1e-5)
         assert np.linalg.det(frame) == pytest.approx(1.0, abs=1e-5)
         assert c["swing_span1"] == pytest.approx(con.swing_span1, rel=REL)
-        assert c["friction_torque"] == pytest.approx(ragdoll.joint_friction(doll, con), rel=REL)
+        assert c["friction_torque"] == pytest.approx(con.friction_torque, rel=REL)
+        assert c["swing_axis1"] == pytest.approx(list(con.swing_axis1), rel=REL, abs=1e-6)
+        assert c["swing_axis2"] == pytest.approx(list(con.swing_axis2), rel=REL, abs=1e-6)
         assert c["friction_torque"] > 0.0
     pairs = {tuple(sorted(p)) for p in doc["disabled_collisions"]}
     assert pairs == {tuple(sorted((c["parent"], c["child"]))) for c in doc["constraints"]}
@@ -93,9 +96,9 @@ def test_contact_friction_is_in_the_document_and_the_mjcf(name: str) -> None:
     geoms = {g.get("name"): g for g in ET.fromstring(mjcf.to_mjcf(doll, skel)).iter("geom")}
     for b, body in zip(doc["bodies"], doll.bodies, strict=True):
         f = b["friction"]
-        want = ragdoll.contact_friction(doll, body)
+        want = [body.friction.sliding, body.friction.torsional, body.friction.rolling]
         assert [f["sliding"], f["torsional"], f["rolling"]] == pytest.approx(want, rel=REL)
-        assert f["rolling"] >= ragdoll.ROUND_FRICTION_SHARE * float(body.size[0]) * (1 - REL)
+        assert f["rolling"] >= physics.ROUND_FRICTION_SHARE * float(body.size[0]) * (1 - REL)
         assert [float(x) for x in geoms[body.name].get("friction").split()] == pytest.approx(want, rel=REL)
     radii = [float(body.size[0]) for body in doll.bodies]
     rolling = [b["friction"]["rolling"] for b in doc["bodies"]]

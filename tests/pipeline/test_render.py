@@ -18,6 +18,7 @@ from autoragdoll.pipeline.results import (
     TRIANGLE_CLASS_NAMES,
     Body,
     ChordalAxis,
+    ContactFriction,
     Mesh,
     Projection,
     Ragdoll,
@@ -118,7 +119,7 @@ def make_body(name: str, shape: str, size: list[float], position: list[float],
     return Body(name=name, joint=0, shape=shape, size=frozen_array(size, np.float64),
                 position=frozen_array(position, np.float64), rotation=frozen_array(rotation),
                 mass=1.0, inertia=frozen_array(np.ones(3)), linear_damping=0.05,
-                angular_damping=0.1)
+                angular_damping=0.1, friction=ContactFriction(0.9, 0.01, 0.01))
 
 
 def make_ragdoll() -> Ragdoll:
@@ -131,7 +132,8 @@ def make_ragdoll() -> Ragdoll:
         make_body("hand_l", "box", [0.06, 0.03, 0.02], [0.78, 1.42, 0.0], rot),
     )
     return Ragdoll(bodies=bodies, constraints=(), disabled_collisions=(), root=0,
-                   up=frozen_array([0.0, 1.0, 0.0]))
+                   up=frozen_array([0.0, 1.0, 0.0]), gravity=9.81, vertical_span=(0.5, 1.8),
+                   friction=ContactFriction(0.9, 0.01, 0.01))
 
 
 @pytest.fixture(scope="module")

@@ -98,7 +98,6 @@ def _nonadjacent_overlap(doll: Ragdoll) -> float:
 def test_rigged_glb_validates_and_weights_partition_unity(case: str, tmp_path: Path) -> None:
     res = case_run(case)
     assert_clean(validate(res.artifacts["rigged.glb"], tmp_path))
-    assert res.skin is not None
     w, j = np.asarray(res.skin.weights), np.asarray(res.skin.joints)
     assert w.shape == (len(res.mesh.vertices), 4) and j.shape == w.shape
     assert np.isfinite(w).all() and (w >= 0.0).all()
@@ -110,7 +109,6 @@ def test_rigged_glb_validates_and_weights_partition_unity(case: str, tmp_path: P
 @pytest.mark.parametrize("case", CASES)
 def test_nonadjacent_bodies_do_not_overlap(case: str) -> None:
     doll = case_run(case).ragdoll
-    assert doll is not None
     assert _nonadjacent_overlap(doll) <= MAX_NONADJACENT_OVERLAP
 
 
@@ -120,7 +118,6 @@ def test_loops_close_at_the_cut_point(case: str) -> None:
     and MJCF carries one connect or weld each; the cup's handle is closed, its wall welded."""
     res = case_run(case)
     doll, skel = res.ragdoll, res.skeleton
-    assert doll is not None
     height = float(np.ptp(res.mesh.vertices @ np.asarray(res.mesh.up), axis=0))
     for a, b in skel.loops:
         assert np.linalg.norm(skel.positions[a] - skel.positions[b]) <= PIVOT_TOLERANCE * height
@@ -138,8 +135,7 @@ def test_loops_close_at_the_cut_point(case: str) -> None:
 @pytest.mark.parametrize("case", _cases(COVERAGE_XFAIL))
 def test_default_shape_covers_the_mesh(case: str) -> None:
     res = case_run(case)
-    assert res.ragdoll is not None
-    share = ragdoll.coverage(res.mesh, res.skeleton, res.ragdoll)
+    share = ragdoll.coverage(res.mesh, res.ragdoll)
     assert share >= MIN_COVERAGE, f"{case}: {share:.3f} of rigged vertices inside a body"
 
 

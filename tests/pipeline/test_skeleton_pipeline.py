@@ -173,7 +173,6 @@ def test_unit_scale_turns_centimetres_into_the_metre_result() -> None:
     assert np.allclose(scaled.mesh.vertices, base.mesh.vertices)
     assert scaled.skeleton.names == base.skeleton.names
     assert np.allclose(scaled.skeleton.positions, base.skeleton.positions, atol=1e-6)
-    assert base.ragdoll is not None and scaled.ragdoll is not None and plain.ragdoll is not None
     assert np.array_equal(scaled.skeleton.vertex_joint, base.skeleton.vertex_joint)
     for a, b in zip(base.ragdoll.bodies, scaled.ragdoll.bodies, strict=True):
         assert a.name == b.name and a.shape == b.shape

@@ -1,0 +1,303 @@
+"""Assemble: the stage itself. Fit, merge and separate the bodies in a unit frame, then make
+the :class:`Ragdoll` result: bodies with mass, inertia, damping and friction, cone-twist
+joints with limits and friction, loop constraints and welds, and the world's gravity.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.ragdoll import fit as fitting
+from autoragdoll.pipeline.ragdoll import merge, physics, separate
+from autoragdoll.pipeline.ragdoll.fit import OVERLAP_SAMPLES, Fit
+from autoragdoll.pipeline.ragdoll.measure import adjacent_pairs, coverage, overlap_ratio, swing_axes
+from autoragdoll.pipeline.ragdoll.shapes import EPS, shape_of
+from autoragdoll.pipeline.results import (
+    F64,
+    I64,
+    Body,
+    Constraint,
+    ContactFriction,
+    LoopConstraint,
+    Mesh,
+    Ragdoll,
+    Skeleton,
+    frozen_array,
+)
+
+# Digits kept of unit-frame coordinates (see _UnitFrame).
+UNIT_DIGITS = 12
+# Mass: density when neither options.density nor options.total_mass is set (water, humans).
+DEFAULT_DENSITY = 1000.0
+# The mesh volume sets the default total mass only when it is at least this share of the
+# bodies' union (an open surface can enclose next to nothing); else the union does.
+MESH_VOLUME_SANE = 0.2
+# Joint limits (radians).
+SWING_MIN = math.radians(10.0)
+SWING_MAX = math.radians(150.0)
+TWIST_SPAN = math.radians(45.0)
+# A parent seen within this share of its distance off the swing plane never blocks it.
+SWING_PLANE_SHARE = 0.25
+
+
+def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> Ragdoll:
+    """Fit bodies to the skeleton's segments, separate them, and joint them with cone twists.
+
+    Mass: ``options.density`` times each body's own share of the bodies' union volume
+    (space where adjacent bodies overlap is split between them); else ``options.total_mass``
+    split by those shares; else the mesh's own volume at the density of water (about 70 kg
+    for a human-sized model, scaling with volume), split the same way. Inertia is the
+    shape's analytic principal inertia for that mass; damping, friction and gravity are
+    in :mod:`autoragdoll.pipeline.ragdoll.physics`.
+    """
+    owner = np.where(np.asarray(mesh.rig_mask, bool), np.asarray(skel.vertex_joint, np.int64), -1)
+    if not (owner >= 0).any():
+        raise DegenerateSkeleton("no skeleton segment owns a rigged vertex", stage="ragdoll")
+    unit = _UnitFrame.of(mesh)
+    fits, joints, body_parent, edges, welds, rounds = _fit_and_separate(
+        unit.mesh(mesh), unit.skeleton(skel), owner, options)
+    fits = [unit.restore(f) for f in fits]
+    welds = tuple(replace(c, pivot=frozen_array(unit.point(c.pivot))) for c in welds)
+    loops = _loop_constraints(skel, joints, body_parent) + welds  # pivots from the real joints
+    up = frozen_array(skel.up, np.float64)
+    bodies, span, friction = _make_bodies(fits, joints, skel, options, mesh_volume(mesh), up)
+    tree = [(int(p), i) for i, p in enumerate(body_parent) if p >= 0]
+    constraints = tuple(_constraint(fits, bodies, tree, p, i, skel, joints) for p, i in tree)
+    disabled = tuple(sorted({(min(a, b), max(a, b)) for a, b in edges}))
+    root = int(np.flatnonzero(body_parent < 0)[0])
+    doll = Ragdoll(
+        bodies=tuple(bodies), constraints=constraints, disabled_collisions=disabled, root=root,
+        up=up, gravity=physics.GRAVITY, vertical_span=span, friction=friction, loops=loops,
+    )
+    return replace(doll, diagnostics=_diagnostics(mesh, doll, rounds, options.seed))
+
+
+@dataclass(frozen=True, slots=True)
+class _UnitFrame:
+    """Coordinates relative to the mesh's box, its longest side 1, rounded to UNIT_DIGITS:
+    bodies are fitted and separated there, so that a mesh at another scale or place gets
+    the same bodies, scaled and moved (its discrete choices see the same numbers)."""
+
+    origin: F64
+    size: float
+
+    @staticmethod
+    def of(mesh: Mesh) -> _UnitFrame:
+        v = np.asarray(mesh.vertices, np.float64)
+        return _UnitFrame(v.min(axis=0), max(float(np.ptp(v, axis=0).max()), EPS))
+
+    def unit(self, xyz: F64) -> F64:
+        return np.round((np.asarray(xyz, np.float64) - self.origin) / self.size, UNIT_DIGITS)
+
+    def point(self, unit_xyz: F64) -> F64:
+        return np.asarray(unit_xyz, np.float64) * self.size + self.origin
+
+    def mesh(self, mesh: Mesh) -> Mesh:
+        return replace(mesh, vertices=frozen_array(self.unit(mesh.vertices)))
+
+    def skeleton(self, skel: Skeleton) -> Skeleton:
+        return replace(skel, positions=frozen_array(self.unit(skel.positions)))
+
+    def restore(self, f: Fit) -> Fit:
+        return Fit(f.shape, f.axes, self.point(f.centre), f.size * self.size, f.floor * self.size)
+
+
+def _fit_and_separate(
+    mesh: Mesh, skel: Skeleton, owner: I64, options: PipelineOptions
+) -> tuple[list[Fit], list[int], I64, set[tuple[int, int]], tuple[LoopConstraint, ...], int]:
+    """Fitted, merged and separated bodies (in the unit frame), their joints, body tree,
+    jointed pairs (tree, skeleton loops and welds), welds and the last shrink rounds."""
+    rng = np.random.default_rng(options.seed)
+    pts, label = fitting.fit_points(mesh, skel, owner, rng)
+    n_vert = min(int((owner >= 0).sum()), fitting.MAX_FIT_VERTICES)
+    joints, groups = fitting.segments(label)
+    scale = float(np.ptp(pts, axis=0).max())
+    shape = shape_of(options.shape)
+    for _ in range(merge.MAX_MERGE_ROUNDS):
+        body_parent = fitting.body_tree(skel, joints)
+        fits = [
+            fitting.fit_segment(pts[g], skel, j, shape, scale, whole=len(np.unique(label[g])) > 1)
+            for j, g in zip(joints, groups, strict=True)
+        ]
+        fitting.cover(fits, [fitting.vertex_points(pts, g, n_vert) for g in groups])
+        gone = merge.swallowed(fits, groups, body_parent, rng)
+        if not gone:
+            break
+        joints, groups = merge.merge(joints, groups, body_parent, gone)
+    edges = {(int(p), i) for i, p in enumerate(body_parent) if p >= 0}
+    edges |= {(c.body1, c.body2) for c in _loop_constraints(skel, joints, body_parent)}
+    cover = separate.cover_sample(mesh, rng)
+    fits, rounds, welds = separate.separate_or_weld(fits, edges, cover, options.seed)
+    return fits, joints, body_parent, edges, welds, rounds
+
+
+def _holding_body(skel: Skeleton, body_of: dict[int, int], j: int) -> int:
+    """The body of joint j or of its nearest ancestor owning one (a leaf owns none), else -1."""
+    parents = np.asarray(skel.parents, np.int64)
+    while j >= 0 and j not in body_of:
+        j = int(parents[j])
+    return body_of.get(j, -1)
+
+
+def _loop_constraints(skel: Skeleton, joints: list[int],
+                      body_parent: I64) -> tuple[LoopConstraint, ...]:
+    """A point constraint for each skeleton loop, between the bodies holding its two ends,
+    at their midpoint; none where those bodies are one or already joined."""
+    body_of = {j: i for i, j in enumerate(joints)}
+    tree = {(min(int(p), i), max(int(p), i)) for i, p in enumerate(body_parent) if p >= 0}
+    out: list[LoopConstraint] = []
+    seen: set[tuple[int, int]] = set()
+    for ja, jb in skel.loops:
+        a, b = _holding_body(skel, body_of, ja), _holding_body(skel, body_of, jb)
+        pair = (min(a, b), max(a, b))
+        if a < 0 or b < 0 or a == b or pair in tree or pair in seen:
+            continue
+        seen.add(pair)
+        pivot = 0.5 * (np.asarray(skel.positions[ja], np.float64) + skel.positions[jb])
+        out.append(LoopConstraint(body1=pair[0], body2=pair[1], pivot=frozen_array(pivot)))
+    return tuple(out)
+
+
+def _own_volumes(fits: list[Fit], seed: int) -> F64:
+    """Each body's volume with space shared by k bodies counted 1/k to each (Monte Carlo).
+
+    Their sum is the volume of the bodies' union, so overlaps near joints add no mass.
+    """
+    rng = np.random.default_rng(seed)
+    out = np.zeros(len(fits))
+    for i, f in enumerate(fits):
+        pts = f.sample_inside(OVERLAP_SAMPLES, rng)
+        k = np.ones(len(pts))
+        for j, g in enumerate(fits):
+            if j != i:
+                k += g.level(pts) <= 1.0
+        out[i] = f.volume() * float(np.mean(1.0 / k))
+    return out
+
+
+def _density(own: F64, options: PipelineOptions, mesh_vol: float) -> float:
+    """kg/m^3 of the bodies: options.density; else options.total_mass over the bodies' union
+    volume; else a total of DEFAULT_DENSITY x the mesh volume (the bodies' union is larger
+    than the mesh, 1.5-2x, so water density on the bodies would overweigh the model)."""
+    union = max(float(own.sum()), EPS)
+    if options.density is not None:
+        return float(options.density)
+    if options.total_mass is not None:
+        return float(options.total_mass) / union
+    volume = mesh_vol if MESH_VOLUME_SANE * union <= mesh_vol <= union else union
+    return DEFAULT_DENSITY * volume / union
+
+
+def mesh_volume(mesh: Mesh) -> float:
+    """Enclosed volume of the rigged surface (signed tetrahedra, exact when closed; a
+    near-closed surface with small holes gives a close value)."""
+    faces = mesh.faces[np.asarray(mesh.rig_mask, bool)[mesh.faces].all(axis=1)]
+    tri = np.asarray(mesh.vertices, np.float64)[faces]
+    tri = tri - tri.reshape(-1, 3).mean(axis=0)
+    return abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
+
+
+def _quat(axes: F64) -> F64:
+    """[x, y, z, w] of a rotation matrix, normalized, w >= 0 (first nonzero positive if w = 0)."""
+    q = np.asarray(Rotation.from_matrix(axes).as_quat(), np.float64)
+    q /= np.linalg.norm(q)
+    lead = q[3] if abs(q[3]) > EPS else q[np.flatnonzero(np.abs(q) > EPS)[0]]
+    return q if lead > 0 else -q
+
+
+def _make_bodies(fits: list[Fit], joints: list[int], skel: Skeleton, options: PipelineOptions,
+                 body_volume_hint: float,
+                 up: F64) -> tuple[list[Body], tuple[float, float], ContactFriction]:
+    """The bodies, the model's span along up and its model-wide contact friction."""
+    own = _own_volumes(fits, options.seed)
+    rho = _density(own, options, body_volume_hint)
+    finished = [f.shape.finish(f.size) for f in fits]
+    quats = [_quat(f.axes) for f in fits]
+    axes = [np.asarray(Rotation.from_quat(q).as_matrix(), np.float64) for q in quats]
+    span = physics.vertical_span(up, [s.kind for s, _ in finished], [z for _, z in finished],
+                                 axes, [f.centre for f in fits])
+    model = physics.model_friction(span)
+    bodies = []
+    for f, j, v, (shape, size), q in zip(fits, joints, own, finished, quats, strict=True):
+        mass = rho * float(v)
+        lin, ang = physics.damping(shape.length(size))
+        bodies.append(Body(
+            name=skel.names[j], joint=j, shape=shape.kind, size=frozen_array(size),
+            position=frozen_array(f.centre), rotation=frozen_array(q), mass=mass,
+            inertia=frozen_array(shape.principal_inertia(size, mass)),
+            linear_damping=lin, angular_damping=ang,
+            friction=physics.contact_friction(model, shape.kind, size),
+        ))
+    return bodies, span, model
+
+
+def _constraint(fits: list[Fit], bodies: list[Body], tree: list[tuple[int, int]], p: int, c: int,
+                skel: Skeleton, joints: list[int]) -> Constraint:
+    """Cone twist at the child's joint, twisting along the child's bone."""
+    j = joints[c]
+    pivot = np.asarray(skel.positions[j], np.float64)
+    child = fits[c]
+    twist = fitting.bone_direction(skel, j, child.centre)
+    if twist is None:
+        twist = child.axes[:, 1]
+    s1, s2 = swing_axes(child.axes, twist)
+    span1 = _swing_span(fits[p], child, pivot, twist, s2)
+    span2 = _swing_span(fits[p], child, pivot, twist, s1)
+    unit_twist = twist / np.linalg.norm(twist)
+    axis1, axis2 = swing_axes(bodies[c].axes, unit_twist)
+    friction = physics.joint_friction(tree, c, pivot, [b.mass for b in bodies],
+                                      [b.position for b in bodies])
+    return Constraint(
+        parent=p, child=c, pivot=frozen_array(pivot), twist_axis=frozen_array(unit_twist),
+        swing_axis1=frozen_array(axis1), swing_axis2=frozen_array(axis2),
+        swing_span1=span1, swing_span2=span2, twist_span=TWIST_SPAN, friction_torque=friction,
+    )
+
+
+def _swing_span(parent: Fit, child: Fit, pivot: F64, twist: F64, motion: F64) -> float:
+    """Largest swing (radians) moving the twist axis along ``motion`` before the child meets
+    the parent: the angle from the twist axis to the parent's centre in the swing plane, less
+    the parent's and the child's angular half-widths seen from the pivot; [10, 150] degrees.
+    """
+    back = parent.centre - pivot
+    dist = float(np.linalg.norm(back))
+    along, across = float(back @ twist), float(abs(back @ motion))
+    if dist <= EPS or math.hypot(along, across) < SWING_PLANE_SHARE * dist:
+        return SWING_MAX
+    theta = math.atan2(across, along)
+    beta = math.atan2(parent.support(motion), dist)
+    reach = max(float(np.linalg.norm(child.centre - pivot)), EPS)
+    gamma = math.atan2(child.support(motion), reach)
+    return float(np.clip(theta - beta - gamma, SWING_MIN, SWING_MAX))
+
+
+def _diagnostics(mesh: Mesh, doll: Ragdoll, rounds: int, seed: int) -> dict[str, float]:
+    """Body count, total mass, worst overlaps and vertex coverage."""
+    adjacent = adjacent_pairs(doll)
+    worst_far, worst_adj = 0.0, 0.0
+    for a, b in fitting.near_pairs([_as_fit(x) for x in doll.bodies]):
+        r = overlap_ratio(doll.bodies[a], doll.bodies[b], samples=OVERLAP_SAMPLES, seed=seed)
+        if (a, b) in adjacent:
+            worst_adj = max(worst_adj, r)
+        else:
+            worst_far = max(worst_far, r)
+    return {
+        "bodies": len(doll.bodies),
+        "total_mass": float(sum(b.mass for b in doll.bodies)),
+        "max_overlap_nonadjacent": worst_far,
+        "max_overlap_adjacent": worst_adj,
+        "coverage": coverage(mesh, doll),
+        "shrink_rounds": rounds,
+        "welds": sum(c.kind == "fixed" for c in doll.loops),
+    }
+
+
+def _as_fit(b: Body) -> Fit:
+    size = np.asarray(b.size, np.float64)
+    return Fit(shape_of(b.shape), b.axes, np.asarray(b.position, np.float64), size, size)

@@ -1,0 +1,324 @@
+"""Fit: one body per skeleton segment, fitted to its points in a bone-aligned or PCA frame.
+
+A body being fitted is a mutable :class:`Fit`; the segments' points are the rigged
+vertices plus area-uniform surface samples (long triangles of coarse meshes have no
+vertices along their length). Also here: the geometry of fits that merging and separation
+share (bounding-sphere pairs, separation test, Monte Carlo overlap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape
+from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
+
+# Fitting: share of a segment's vertices the fitted body contains; percentile of the extent.
+FIT_QUANTILE = 0.9
+# Coverage repair target: share of a segment's vertices that must lie in some body.
+COVER_QUANTILE = 0.95
+EXTENT_PERCENTILE = 1.0
+# A limb keeps its bone-aligned frame unless the PCA frame is this much smaller in volume.
+LIMB_FRAME_SLACK = 1.15
+# Non-adjacent bodies end separated: each one's surface lies outside the other grown by this.
+SEPARATION_GAP = 0.03
+# Each shrink (and growth) step changes this share of a body's extent.
+SHRINK_STEP = 0.05
+# A body never shrinks below this share of its fitted extent along any axis.
+MIN_EXTENT_SHARE = 0.2
+# Area-uniform samples of the rigged surface that bodies are fitted to with the vertices.
+FIT_SURFACE_SAMPLES = 20000
+OVERLAP_SAMPLES = 4096
+# A limb's core: points within this many mid-bone radii of its bone (drops stray labels).
+CORE_RADIUS_FACTOR = 1.15
+MIN_CORE_POINTS = 16
+# The middle of a bone, as fractions of its length, where a limb's radius is measured.
+CORE_SPAN = (0.25, 0.75)
+# Coverage repair: a body whose segment has more than (1 - COVER_QUANTILE) of its mesh vertices
+# (the points coverage counts) in no body grows toward them by SHRINK_STEP per round, for at
+# most this many rounds.
+MAX_COVER_ROUNDS = 40
+# Vertices used for fitting (with the surface samples); larger meshes are subsampled.
+MAX_FIT_VERTICES = 20000
+# Smallest body extent, relative to the model's size (degenerate segments).
+MIN_SIZE_SHARE = 1e-3
+# Frames: a cross axis shorter than this is degenerate; an axis whose dot product with the
+# direction it should point along is below this counts as normal to it.
+MIN_AXIS_NORM = 1e-6
+MIN_ALIGNMENT = 1e-9
+
+
+@dataclass(slots=True)
+class Fit:
+    """A body while it is being fitted and shrunk (mutable)."""
+
+    shape: Shape
+    axes: F64  # (3, 3) columns: local X, Y, Z in world
+    centre: F64  # (3,) world
+    size: F64  # shape parameters, see Body.size
+    floor: F64  # smallest allowed size
+
+    def copy(self) -> Fit:
+        return Fit(self.shape, self.axes, self.centre.copy(), self.size.copy(), self.floor)
+
+    def level(self, world: F64) -> F64:
+        """Shape level of world points (n, 3)."""
+        return self.shape.level(self.size, (world - self.centre) @ self.axes)
+
+    def surface(self) -> F64:
+        """(k, 3) world points on the surface."""
+        return self.shape.surface_points(self.size) @ self.axes.T + self.centre
+
+    def volume(self) -> float:
+        return self.shape.volume(self.size)
+
+    def reach(self) -> float:
+        """Bounding radius about the centre (see :meth:`Shape.reach`)."""
+        return self.shape.reach(self.size)
+
+    def support(self, u: F64) -> float:
+        """Half-width along world direction u (centre to the tangent plane)."""
+        d = self.axes.T @ (np.asarray(u, np.float64) / max(float(np.linalg.norm(u)), EPS))
+        return self.shape.support(self.size, d)
+
+    def sample_inside(self, n: int, rng: np.random.Generator) -> F64:
+        """(n, 3) world points uniform inside."""
+        return self.shape.sample_inside(self.size, n, rng) @ self.axes.T + self.centre
+
+
+def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
+                rng: np.random.Generator) -> tuple[F64, I64]:
+    """Rigged vertices plus area-uniform surface samples, each with its segment's joint.
+
+    A sample takes, among its face's corner segments, the one whose bone is nearest.
+    """
+    verts = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
+    faces = faces[(owner[faces] >= 0).all(axis=1)]
+    rigged = np.flatnonzero(owner >= 0)
+    if len(rigged) > MAX_FIT_VERTICES:
+        rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
+    tri = verts[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if len(faces) == 0 or float(area.sum()) <= EPS:
+        return verts[rigged], owner[rigged]
+    face = rng.choice(len(faces), size=FIT_SURFACE_SAMPLES, p=area / area.sum())
+    w = rng.random((FIT_SURFACE_SAMPLES, 2))
+    flip = w.sum(axis=1) > 1.0
+    w[flip] = 1.0 - w[flip]
+    bary = np.column_stack([1.0 - w.sum(axis=1), w])
+    samples = np.einsum("sk,skd->sd", bary, tri[face])
+    cand = owner[faces[face]]
+    dist = np.stack([bone_distance(samples, cand[:, k], skel) for k in range(3)], axis=1)
+    label = cand[np.arange(len(cand)), np.argmin(dist, axis=1)]
+    return np.vstack([verts[rigged], samples]), np.concatenate([owner[rigged], label])
+
+
+def vertex_points(pts: F64, group: I64, n_vert: int) -> F64:
+    """A segment's mesh vertices among its fit points (all its points when it has none)."""
+    own = group[group < n_vert]
+    return pts[own] if len(own) else pts[group]
+
+
+def bone_distance(points: F64, joint: I64, skel: Skeleton) -> F64:
+    """Distance from each point to the nearest bone leaving its joint (joint -> a child)."""
+    parents = np.asarray(skel.parents, np.int64)
+    pos = np.asarray(skel.positions, np.float64)
+    kids = [np.flatnonzero(parents == j) for j in range(len(parents))]
+    width = max(1, max(len(k) for k in kids))
+    ends = np.array([[pos[k[i % len(k)]] if len(k) else pos[j] for i in range(width)]
+                     for j, k in enumerate(kids)])
+    a = pos[joint][:, None, :]
+    ab = ends[joint] - a
+    t = np.clip(((points[:, None, :] - a) * ab).sum(2) / np.maximum((ab * ab).sum(2), EPS), 0, 1)
+    d = np.linalg.norm(points[:, None, :] - (a + t[..., None] * ab), axis=2)
+    return d.min(axis=1)
+
+
+def segments(owner: I64) -> tuple[list[int], list[I64]]:
+    """Joints owning at least one vertex (ascending) and each one's vertex indices."""
+    idx = np.flatnonzero(owner >= 0)
+    if len(idx) == 0:
+        return [], []
+    order = idx[np.argsort(owner[idx], kind="stable")]
+    keys, starts = np.unique(owner[order], return_index=True)
+    groups = np.split(order, starts[1:])
+    return [int(k) for k in keys], groups
+
+
+def body_tree(skel: Skeleton, joints: list[int]) -> I64:
+    """Parent body of each body: the body of the nearest ancestor joint owning one.
+
+    Bodies without any ancestor body hang from the first such body (the root body).
+    """
+    body_of = {j: i for i, j in enumerate(joints)}
+    parents = np.asarray(skel.parents, np.int64)
+    out = np.full(len(joints), -1, np.int64)
+    for i, j in enumerate(joints):
+        a = int(parents[j])
+        while a >= 0 and a not in body_of:
+            a = int(parents[a])
+        out[i] = body_of[a] if a >= 0 else -1
+    orphans = np.flatnonzero(out < 0)
+    out[orphans[1:]] = orphans[0]
+    return out
+
+
+def bone_direction(skel: Skeleton, j: int, centroid: F64) -> F64 | None:
+    """Unit direction of joint j's bone: to its only child, else to its segment's centroid."""
+    kids = np.flatnonzero(np.asarray(skel.parents) == j)
+    target = skel.positions[kids[0]] if len(kids) == 1 else centroid
+    d = np.asarray(target, np.float64) - skel.positions[j]
+    n = float(np.linalg.norm(d))
+    return d / n if n > EPS else None
+
+
+def _frame(y: F64, pts: F64) -> F64:
+    """Right-handed axes with local Y = y and local X = the widest spread normal to it."""
+    flat = pts - pts.mean(axis=0)
+    flat = flat - np.outer(flat @ y, y)
+    _, vecs = np.linalg.eigh(flat.T @ flat)
+    x = vecs[:, 2] - (vecs[:, 2] @ y) * y
+    if np.linalg.norm(x) < MIN_AXIS_NORM:
+        x = np.eye(3)[int(np.argmin(np.abs(y)))]
+        x = x - (x @ y) * y
+    x /= np.linalg.norm(x)
+    x = x if x[int(np.argmax(np.abs(x)))] > 0 else -x
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def _pca_y(pts: F64, toward: F64) -> F64:
+    """First principal axis, pointing along ``toward`` (or its largest component positive)."""
+    c = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(c.T @ c)
+    y = vecs[:, 2]
+    s = y @ toward
+    if abs(s) < MIN_ALIGNMENT:
+        s = y[int(np.argmax(np.abs(y)))]
+    return y if s > 0 else -y
+
+
+def fit_segment(pts: F64, skel: Skeleton, j: int, shape: Shape, scale: float, *,
+                 whole: bool = False) -> Fit:
+    """Fit a body to a segment's vertices, in the bone frame for limbs, else the PCA frame.
+
+    ``whole`` bodies (several merged segments) are fitted in their PCA frame to all points.
+    """
+    kids = np.flatnonzero(np.asarray(skel.parents) == j)
+    if whole:
+        return _fit_in_frame(pts, _frame(_pca_y(pts, pts.mean(axis=0) - skel.positions[j]), pts),
+                             shape, scale)
+    if len(kids) == 1:
+        pts = _limb_core(pts, skel.positions[j], skel.positions[kids[0]])
+    centroid = pts.mean(axis=0)
+    bone = bone_direction(skel, j, centroid)
+    toward = bone if bone is not None else centroid - skel.positions[j]
+    pca = _fit_in_frame(pts, _frame(_pca_y(pts, toward), pts), shape, scale)
+    if bone is None or len(pts) < 4:
+        return pca
+    limb = _fit_in_frame(pts, _frame(bone, pts), shape, scale)
+    is_limb = int((np.asarray(skel.parents) == j).sum()) == 1
+    slack = LIMB_FRAME_SLACK if is_limb else 1.0
+    return limb if limb.volume() <= slack * pca.volume() else pca
+
+
+def _limb_core(pts: F64, a: F64, b: F64) -> F64:
+    """Points of a limb segment within CORE_RADIUS_FACTOR mid-bone radii of its bone a -> b.
+
+    The radius is measured on the middle half of the bone, where no neighbouring segment's
+    stray points reach; segments with too few points there are kept whole.
+    """
+    ab = np.asarray(b, np.float64) - a
+    length2 = float(ab @ ab)
+    if length2 <= EPS:
+        return pts
+    t = (pts - a) @ ab / length2
+    rho = np.linalg.norm(pts - a - np.outer(t, ab), axis=1)
+    mid = (t > CORE_SPAN[0]) & (t < CORE_SPAN[1])
+    if int(mid.sum()) < MIN_CORE_POINTS:
+        return pts
+    keep = rho <= CORE_RADIUS_FACTOR * float(np.quantile(rho[mid], FIT_QUANTILE))
+    return pts[keep] if int(keep.sum()) >= MIN_CORE_POINTS else pts
+
+
+def _fit_in_frame(pts: F64, axes: F64, shape: Shape, scale: float) -> Fit:
+    """Robust extent in the given axes, scaled so FIT_QUANTILE of the points are inside."""
+    q = pts @ axes
+    lo = np.percentile(q, EXTENT_PERCENTILE, axis=0)
+    hi = np.percentile(q, 100.0 - EXTENT_PERCENTILE, axis=0)
+    tiny = MIN_SIZE_SHARE * scale
+    half = np.maximum((hi - lo) / 2.0, tiny)
+    centre_local = (hi + lo) / 2.0
+    local = q - centre_local
+    size = shape.initial_size(local, half, tiny, FIT_QUANTILE)
+    size *= max(float(np.quantile(shape.level(size, local), FIT_QUANTILE)), EPS)
+    size = np.maximum(size, shape.floor_size(tiny))
+    return Fit(shape, axes, axes @ centre_local, size, size * MIN_EXTENT_SHARE)
+
+
+def cover(fits: list[Fit], points: list[F64]) -> None:
+    """Grow bodies toward their segment's points that no body contains."""
+    allpts = np.vstack(points)
+    tree = cKDTree(allpts)
+    start = np.cumsum([0] + [len(p) for p in points])
+    held = [_held(f, allpts, tree) for f in fits]
+    for _ in range(MAX_COVER_ROUNDS):
+        inside = np.zeros(len(allpts), bool)
+        inside[np.concatenate(held)] = True
+        grew = False
+        for i, f in enumerate(fits):
+            miss = points[i][~inside[start[i]:start[i + 1]]]
+            if len(miss) > (1.0 - COVER_QUANTILE) * len(points[i]):
+                grow(f, miss)
+                held[i] = _held(f, allpts, tree)
+                grew = True
+        if not grew:
+            return
+
+
+def _held(f: Fit, pts: F64, tree: cKDTree) -> I64:
+    """Indices of the points (indexed by ``tree``) inside a body."""
+    idx = np.asarray(tree.query_ball_point(f.centre, f.reach() * (1.0 + EPS)), np.int64)
+    return idx[f.level(pts[idx]) <= 1.0] if len(idx) else idx
+
+
+def grow(f: Fit, miss: F64) -> None:
+    """Extend a body toward world points (k, 3) outside it, per local axis by their reach."""
+    q = (miss - f.centre) @ f.axes
+    extent = f.shape.grow_extent(f.size)
+    reach = ((q / extent) ** 2).mean(axis=0)
+    delta = SHRINK_STEP * extent * reach / max(float(reach.max()), EPS)
+    side = np.sign(q).mean(axis=0)
+    f.size = f.shape.grow(f.size, delta)
+    f.centre = f.centre + f.axes @ (side * delta)
+
+
+def near_pairs(fits: list[Fit]) -> list[tuple[int, int]]:
+    """Pairs (a < b) whose bounding spheres meet."""
+    centres = np.array([f.centre for f in fits])
+    radii = np.array([f.reach() for f in fits]) * (1.0 + SEPARATION_GAP)
+    if len(fits) < 2:
+        return []
+    tree = cKDTree(centres)
+    pairs = tree.query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return []
+    d = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
+    keep = pairs[d <= radii[pairs[:, 0]] + radii[pairs[:, 1]]]
+    return sorted((int(min(a, b)), int(max(a, b))) for a, b in keep)
+
+
+def apart(a: Fit, b: Fit) -> bool:
+    """True when each body's surface samples lie outside the other grown by SEPARATION_GAP."""
+    lim = 1.0 + SEPARATION_GAP
+    return bool(b.level(a.surface()).min() > lim and a.level(b.surface()).min() > lim)
+
+
+def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:
+    small, big = (a, b) if a.volume() <= b.volume() else (b, a)
+    pts = small.sample_inside(OVERLAP_SAMPLES // 4, rng)
+    return float(np.mean(big.level(pts) <= 1.0))
+

@@ -1,0 +1,333 @@
+"""Body shapes: one small class per kind, each with its level, volume, inertia and samples.
+
+A shape's ``size`` is its parameter vector (see :class:`autoragdoll.pipeline.results.Body`).
+The fitting operations (:meth:`Shape.initial_size`, :meth:`Shape.cut`, :meth:`Shape.grow`)
+are defined for the kinds bodies are fitted as (ellipsoid, capsule, box); a sphere only
+ever results from a capsule with no cylinder left (:meth:`Capsule.finish`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from autoragdoll.pipeline.results import F64, SHAPE_KINDS, ShapeKind
+
+EPS = 1e-12
+# Deterministic surface directions per body (see surface_points).
+SURFACE_SAMPLES = 700
+# A capsule whose half-height is at most this share of its radius is a sphere.
+SPHERE_SHARE = 1e-3
+
+
+def _unit_surface(n: int) -> F64:
+    """(n, 3) deterministic, evenly spread unit-sphere directions (Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    y = 1.0 - 2.0 * i / n
+    t = math.pi * (1.0 + math.sqrt(5.0)) * i
+    rr = np.sqrt(1.0 - y * y)
+    return np.stack([rr * np.cos(t), y, rr * np.sin(t)], axis=1)
+
+
+_SPHERE = _unit_surface(SURFACE_SAMPLES)
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+
+
+def _unit_ball(n: int, rng: np.random.Generator) -> F64:
+    """(n, 3) points uniform in the unit ball."""
+    ball = rng.normal(size=(n, 3))
+    ball *= (rng.random(n) ** (1.0 / 3.0) / np.linalg.norm(ball, axis=1))[:, None]
+    return ball
+
+
+class Shape:
+    """A solid body shape centred at its local origin. Subclasses set ``kind``."""
+
+    kind: ClassVar[ShapeKind]
+
+    def level(self, size: F64, q: F64) -> F64:
+        """Scale s at which each local point q (n, 3) lies on the surface scaled by s.
+
+        A point is inside the body when its level is <= 1 and inside the body grown by g
+        when its level is <= 1 + g (uniform scaling about the centre).
+        """
+        raise NotImplementedError
+
+    def volume(self, size: F64) -> float:
+        """Volume (m^3 for sizes in metres)."""
+        raise NotImplementedError
+
+    def principal_inertia(self, size: F64, mass: float) -> F64:
+        """(3,) principal moments of the solid of the given mass about its centre, local axes."""
+        raise NotImplementedError
+
+    def support(self, size: F64, d: F64) -> float:
+        """Half-width along local unit direction d (centre to tangent plane)."""
+        raise NotImplementedError
+
+    def surface_points(self, size: F64) -> F64:
+        """(k, 3) points on the surface, local frame."""
+        raise NotImplementedError
+
+    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
+        """(n, 3) points uniformly distributed inside, local frame."""
+        raise NotImplementedError
+
+    def radius(self, size: F64) -> float:
+        """Radius of the smallest centred sphere holding the body."""
+        raise NotImplementedError
+
+    def reach(self, size: F64) -> float:
+        """A centred radius holding the body, as bodies being fitted are bounded
+        (for an ellipsoid the length of its radii vector, looser than :meth:`radius`)."""
+        return float(np.linalg.norm(size))
+
+    def length(self, size: F64) -> float:
+        """Characteristic length (m) of the body: its longest extent."""
+        return 2.0 * float(size.max())
+
+    def contact_radius(self, size: F64) -> float:
+        """Radius of the body's contact patch: its smallest half size."""
+        return float(size.min())
+
+    # -------------------------------------------------------------- fitting
+
+    def initial_size(self, local: F64, half: F64, tiny: float, quantile: float) -> F64:
+        """Size before scaling, from centred local points and their robust half extents."""
+        return half.copy()
+
+    def floor_size(self, tiny: float) -> F64 | float:
+        """Smallest size a fitted body keeps (elementwise lower bound)."""
+        return tiny
+
+    def major_axis(self, w: F64) -> int:
+        """The local axis an axial cut shortens, given the squared direction cosines w."""
+        return int(np.argmax(w))
+
+    def cut(self, size: F64, floor: F64, d: F64, w: F64, step: float) -> tuple[F64, F64]:
+        """(new size, local centre shift) of a cut facing local unit direction d with axis
+        weights w, each half size losing ``step`` of itself times its weight, the far side
+        kept fixed; never below ``floor``."""
+        delta = np.minimum(step * size * w, 2.0 * (size - floor)) / 2.0
+        return size - delta, -np.sign(d) * delta
+
+    def grow_extent(self, size: F64) -> F64:
+        """(3,) local half extents along each axis."""
+        return np.asarray(size, np.float64)
+
+    def grow(self, size: F64, delta: F64) -> F64:
+        """Size grown by local per-axis extents delta (3,)."""
+        return size + delta
+
+    def finish(self, size: F64) -> tuple[Shape, F64]:
+        """The shape and size a fitted body ends as."""
+        return self, size.copy()
+
+
+class Ellipsoid(Shape):
+    """Solid ellipsoid; size (3,) radii along local X, Y, Z."""
+
+    kind = "ellipsoid"
+
+    def level(self, size: F64, q: F64) -> F64:
+        radii = np.broadcast_to(size, (3,))
+        return np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1))
+
+    def volume(self, size: F64) -> float:
+        return 4.0 / 3.0 * math.pi * float(np.prod(size))
+
+    def principal_inertia(self, size: F64, mass: float) -> F64:
+        a2 = np.asarray(size, np.float64) ** 2
+        return mass / 5.0 * np.array([a2[1] + a2[2], a2[0] + a2[2], a2[0] + a2[1]])
+
+    def support(self, size: F64, d: F64) -> float:
+        return float(np.sqrt(((d * size) ** 2).sum()))
+
+    def surface_points(self, size: F64) -> F64:
+        return _SPHERE * size
+
+    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
+        return _unit_ball(n, rng) * size
+
+    def radius(self, size: F64) -> float:
+        return float(np.asarray(size, np.float64).max())
+
+
+class Sphere(Shape):
+    """Solid sphere; size (1,) radius."""
+
+    kind = "sphere"
+
+    def level(self, size: F64, q: F64) -> F64:
+        radii = np.full(3, size[0])
+        return np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1))
+
+    def volume(self, size: F64) -> float:
+        return 4.0 / 3.0 * math.pi * float(size[0]) ** 3
+
+    def principal_inertia(self, size: F64, mass: float) -> F64:
+        return np.full(3, 0.4 * mass * float(size[0]) ** 2)
+
+    def support(self, size: F64, d: F64) -> float:
+        return float(size[0])
+
+    def surface_points(self, size: F64) -> F64:
+        return _SPHERE * size[0]
+
+    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
+        return _unit_ball(n, rng) * size[0]
+
+    def radius(self, size: F64) -> float:
+        return float(np.asarray(size, np.float64).max())
+
+    def contact_radius(self, size: F64) -> float:
+        return float(size[0])
+
+
+class Box(Shape):
+    """Solid box; size (3,) half extents along local X, Y, Z."""
+
+    kind = "box"
+
+    def level(self, size: F64, q: F64) -> F64:
+        return np.abs(np.asarray(q, np.float64) / size).max(axis=1)
+
+    def volume(self, size: F64) -> float:
+        return 8.0 * float(np.prod(size))
+
+    def principal_inertia(self, size: F64, mass: float) -> F64:
+        a2 = np.asarray(size, np.float64) ** 2
+        return mass / 3.0 * np.array([a2[1] + a2[2], a2[0] + a2[2], a2[0] + a2[1]])
+
+    def support(self, size: F64, d: F64) -> float:
+        return float((np.abs(d) * size).sum())
+
+    def surface_points(self, size: F64) -> F64:
+        cube = _SPHERE / np.abs(_SPHERE).max(axis=1, keepdims=True)
+        return np.vstack([cube, _CORNERS]) * size
+
+    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
+        _unit_ball(n, rng)  # the same random stream for every shape kind
+        return (rng.random((n, 3)) * 2.0 - 1.0) * size
+
+    def radius(self, size: F64) -> float:
+        return float(np.linalg.norm(np.asarray(size, np.float64)))
+
+
+class Capsule(Shape):
+    """Solid capsule along local Y; size (radius, half_height of its cylinder)."""
+
+    kind = "capsule"
+
+    def level(self, size: F64, q: F64) -> F64:
+        """Solves dist(q, s * segment) = s * r for s."""
+        q = np.asarray(q, np.float64)
+        r, h = float(size[0]), float(size[1])
+        rho = np.hypot(q[:, 0], q[:, 2])
+        a = np.abs(q[:, 1])
+        side = rho / r
+        if h <= EPS:
+            return np.asarray(np.sqrt(rho**2 + a**2) / r, np.float64)
+        c = a**2 + rho**2
+        b = 2.0 * a * h
+        disc = np.maximum(b**2 + 4.0 * (r**2 - h**2) * c, 0.0)
+        cap = 2.0 * c / np.maximum(b + np.sqrt(disc), EPS)
+        return np.asarray(np.where(side * h >= a, side, cap), np.float64)
+
+    def volume(self, size: F64) -> float:
+        r, h = float(size[0]), float(size[1])
+        return math.pi * r * r * 2.0 * h + 4.0 / 3.0 * math.pi * r**3
+
+    def principal_inertia(self, size: F64, mass: float) -> F64:
+        r, h = float(size[0]), float(size[1])
+        v_cyl, v_sph = 2.0 * math.pi * r * r * h, 4.0 / 3.0 * math.pi * r**3
+        m_cyl = mass * v_cyl / (v_cyl + v_sph)
+        m_sph = mass - m_cyl
+        axial = 0.5 * m_cyl * r * r + 0.4 * m_sph * r * r
+        across = m_cyl * (r * r / 4.0 + h * h / 3.0) + m_sph * (0.4 * r * r + h * h + 0.75 * h * r)
+        return np.array([across, axial, across])
+
+    def support(self, size: F64, d: F64) -> float:
+        return float(size[0] + size[1] * abs(d[1]))
+
+    def surface_points(self, size: F64) -> F64:
+        s = _SPHERE
+        r, h = float(size[0]), float(size[1])
+        caps = s * r + np.where(s[:, 1:2] >= 0, 1.0, -1.0) * np.array([0.0, h, 0.0])
+        ring = s * np.array([r, 0.0, r]) / np.maximum(np.hypot(s[:, 0], s[:, 2]), EPS)[:, None]
+        ring[:, 1] = s[:, 1] * h
+        return np.vstack([caps, ring])
+
+    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
+        ball = _unit_ball(n, rng)
+        r, h = float(size[0]), float(size[1])
+        in_cyl = rng.random(n) < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r)
+        cyl = ball[:, [0, 2]] / np.maximum(np.linalg.norm(ball[:, [0, 2]], axis=1), EPS)[:, None]
+        cyl *= np.sqrt(rng.random(n))[:, None] * r
+        pts = ball * r + np.where(ball[:, 1:2] >= 0, 1.0, -1.0) * np.array([0.0, h, 0.0])
+        y = (rng.random(n) * 2.0 - 1.0) * h
+        pts[in_cyl] = np.stack([cyl[:, 0], y, cyl[:, 1]], axis=1)[in_cyl]
+        return pts
+
+    def radius(self, size: F64) -> float:
+        return float(size[0] + size[1])
+
+    def reach(self, size: F64) -> float:
+        return float(size[0] + size[1])
+
+    def length(self, size: F64) -> float:
+        return 2.0 * (float(size.max()) + float(size[0]))
+
+    def contact_radius(self, size: F64) -> float:
+        return float(size[0])
+
+    def initial_size(self, local: F64, half: F64, tiny: float, quantile: float) -> F64:
+        r = max(float(np.quantile(np.hypot(local[:, 0], local[:, 2]), quantile)), tiny)
+        return np.array([r, max(float(half[1]) - r, 0.0)])
+
+    def floor_size(self, tiny: float) -> F64 | float:
+        return np.array([tiny, 0.0])
+
+    def major_axis(self, w: F64) -> int:
+        return 1
+
+    def cut(self, size: F64, floor: F64, d: F64, w: F64, step: float) -> tuple[F64, F64]:
+        r, h = float(size[0]), float(size[1])
+        dy = step * (h + r) * w[1] / 2.0
+        dh = min(dy, h - float(floor[1]))
+        dr = step * r * (w[0] + w[2]) / 2.0 + (dy - dh)
+        dr = min(dr, r - float(floor[0]))
+        radial = np.array([d[0], 0.0, d[2]])
+        radial = radial / max(float(np.linalg.norm(radial)), EPS)
+        shift = -np.sign(d[1]) * dh * np.array([0.0, 1.0, 0.0]) - dr * radial
+        return np.array([r - dr, h - dh]), shift
+
+    def grow_extent(self, size: F64) -> F64:
+        r, h = float(size[0]), float(size[1])
+        return np.array([r, h + r, r])
+
+    def grow(self, size: F64, delta: F64) -> F64:
+        r, h = float(size[0]), float(size[1])
+        dr = max(float(delta[0]), float(delta[2]))
+        return np.array([r + dr, h + max(float(delta[1]) - dr, 0.0)])
+
+    def finish(self, size: F64) -> tuple[Shape, F64]:
+        """A capsule with no cylinder left is a sphere."""
+        if size[1] <= SPHERE_SHARE * size[0]:
+            return SPHERES, size[:1].copy()
+        return self, size.copy()
+
+
+SPHERES = Sphere()
+SHAPES: dict[ShapeKind, Shape] = {s.kind: s for s in (Ellipsoid(), Capsule(), Box(), SPHERES)}
+assert tuple(SHAPES) == SHAPE_KINDS
+
+
+def shape_of(kind: str) -> Shape:
+    """The shape class instance of a kind; ValueError naming the kinds for any other."""
+    try:
+        return SHAPES[kind]  # type: ignore[index]
+    except KeyError:
+        raise ValueError(f"unknown body shape {kind!r}; choose one of {', '.join(SHAPES)}") from None
