@@ -22,7 +22,6 @@ teeth, nails) and bodies away from it (a prop beside the figure) are kept but no
 from __future__ import annotations
 
 import io
-import json
 import re
 import struct
 from dataclasses import dataclass, replace
@@ -35,6 +34,7 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from autoragdoll.pipeline import glb
 from autoragdoll.pipeline.errors import (
     EmptyMesh,
     ExternalReference,
@@ -64,8 +64,6 @@ SNIFF_BYTES = 65536
 # Longest error detail taken from a parser's exception.
 MAX_DETAIL_CHARS = 200
 
-_GLB_MAGIC = b"glTF"
-_GLB_JSON_CHUNK = 0x4E4F534A
 _STL_HEADER_BYTES = 84
 _STL_FACE_BYTES = 50
 _OFF_HEADER = re.compile(rb"\A(?:\s*#[^\n]*\n)*\s*[A-Z0-9]*OFF\b")
@@ -121,7 +119,7 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
     if len(data) == 0:
         raise EmptyMesh("upload is empty (0 bytes)", stage=STAGE)
     if fmt in ("glb", "gltf"):
-        _check_gltf_references(data, fmt)
+        glb.check_self_contained(data, fmt, stage=STAGE)
     parts = _scene_parts(_parse(data, fmt))
     if not parts and _sniff(data) is None:
         raise UnreadableMesh(
@@ -202,7 +200,7 @@ def _sniff(data: bytes) -> str | None:
     """The format the bytes look like, or None."""
     head = data[:SNIFF_BYTES]
     text = head.lstrip()
-    if head.startswith(_GLB_MAGIC):
+    if head.startswith(glb.MAGIC_BYTES):
         return "glb"
     if text.startswith(b"ply"):
         return "ply"
@@ -228,40 +226,6 @@ def _is_binary_stl(data: bytes) -> bool:
 
 
 # ---------------------------------------------------------------------------- parsing
-
-
-def _check_gltf_references(data: bytes, fmt: str) -> None:
-    """Raise ExternalReference for any glTF buffer that is not in the upload itself."""
-    header = _gltf_json(data, fmt)
-    buffers = header.get("buffers", []) if isinstance(header, dict) else []
-    for i, buf in enumerate(buffers if isinstance(buffers, list) else []):
-        uri = buf.get("uri") if isinstance(buf, dict) else None
-        if uri is None:
-            continue
-        if isinstance(uri, str) and uri.startswith("data:"):
-            if "base64," not in uri:
-                raise UnreadableMesh(f"glTF buffer {i} has a data: URI that is not base64",
-                                     stage=STAGE)
-            continue
-        raise ExternalReference(
-            f"glTF buffer {i} refers to external URI {str(uri)!r}; only self-contained files "
-            "(GLB or data: URIs) are accepted", stage=STAGE,
-        )
-
-
-def _gltf_json(data: bytes, fmt: str) -> Any:
-    """The JSON header of a .gltf or the JSON chunk of a .glb."""
-    try:
-        if fmt == "gltf":
-            return json.loads(data.decode("utf-8-sig"))
-        if len(data) < 20 or not data.startswith(_GLB_MAGIC):
-            raise ValueError("missing glTF magic or header")
-        length, kind = struct.unpack_from("<II", data, 12)
-        if kind != _GLB_JSON_CHUNK or 20 + length > len(data):
-            raise ValueError("first chunk is not a complete JSON chunk")
-        return json.loads(data[20:20 + length].decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise UnreadableMesh(f"cannot read {fmt} header: {_one_line(exc)}", stage=STAGE) from exc
 
 
 def _check_off_counts(data: bytes, parts: list[_Part]) -> None:

@@ -15,6 +15,7 @@ from pydantic import ValidationError
 
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.service.atomic import write_atomic
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -119,7 +120,7 @@ def _cmd_rig(args: argparse.Namespace) -> int:
     out: Path = args.outdir
     out.mkdir(parents=True, exist_ok=True)
     for name, blob in result.artifacts.items():
-        _write_atomic(out / name, blob)
+        write_atomic(out / name, blob)
     if args.debug_images:
         from autoragdoll.pipeline import render
 
@@ -128,12 +129,6 @@ def _cmd_rig(args: argparse.Namespace) -> int:
     print(f"rigged {path.name}: {len(result.skeleton.names)} joints, "
           f"{len(result.ragdoll.bodies) if result.ragdoll else 0} bodies, {t:.2f} s -> {out}")
     return 0
-
-
-def _write_atomic(path: Path, blob: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(blob)
-    tmp.replace(path)
 
 
 if __name__ == "__main__":

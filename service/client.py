@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -21,6 +19,8 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import httpx
+
+from autoragdoll.service.atomic import write_atomic
 
 MANIFEST_NAME = "manifest.json"
 DEFAULT_POLL_S = 0.5
@@ -59,7 +59,7 @@ class Manifest:
     def put(self, key: str, entry: dict[str, Any]) -> None:
         with self._lock:
             self._data[key] = entry
-            _write_atomic(self.path, json.dumps(self._data, indent=2, sort_keys=True).encode())
+            write_atomic(self.path, json.dumps(self._data, indent=2, sort_keys=True).encode())
 
 
 class Progress:
@@ -81,14 +81,6 @@ class Progress:
             if n == self.total:
                 self.stream.write("\n")
             self.stream.flush()
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
 
 
 def _sha256(data: bytes) -> str:
@@ -196,7 +188,7 @@ class BulkClient:
             sha = _sha256(r.content)
             if f'"{sha}"' != art["etag"]:
                 raise ValueError(f"{art['name']} of job {job['id']} failed its checksum")
-            _write_atomic(target / art["name"], r.content)
+            write_atomic(target / art["name"], r.content)
             hashes[art["name"]] = sha
         return hashes
 

@@ -14,9 +14,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Protocol
 
+from autoragdoll.service.atomic import TEMP_PREFIX, write_atomic
 from autoragdoll.service.settings import Settings
 
-TEMP_PREFIX = ".tmp-"
 READ_CHUNK_BYTES = 256 * 1024
 INPUT_NAME = "input"
 
@@ -75,19 +75,7 @@ class LocalStorage:
         return self._dir(job_id) / name
 
     def put(self, job_id: str, name: str, data: bytes) -> None:
-        target = self._path(job_id, name)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=target.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        _fsync_dir(target.parent)
+        write_atomic(self._path(job_id, name), data)
 
     def get(self, job_id: str, name: str) -> bytes:
         return self._path(job_id, name).read_bytes()
@@ -135,15 +123,6 @@ class LocalStorage:
         fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=self.root)
         os.close(fd)
         os.unlink(tmp)
-
-
-def _fsync_dir(path: Path) -> None:
-    """Make a rename in ``path`` durable."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def open_storage(settings: Settings) -> Storage:

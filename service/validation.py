@@ -8,21 +8,17 @@ unparseable bodies) are found by the worker when it loads the mesh, and end the 
 from __future__ import annotations
 
 import json
-import struct
 import unicodedata
 from typing import Any
 
 from pydantic import ValidationError
 
-from autoragdoll.pipeline.errors import EmptyMesh, ExternalReference, UnreadableMesh
+from autoragdoll.pipeline import glb
+from autoragdoll.pipeline.errors import EmptyMesh
 from autoragdoll.pipeline.mesh_io import detect_format
 from autoragdoll.pipeline.options import PipelineOptions
 
 MAX_FILENAME_CHARS = 255
-GLB_MAGIC = b"glTF"
-GLB_HEADER_BYTES = 12
-GLB_CHUNK_HEADER_BYTES = 8
-GLB_JSON_CHUNK = 0x4E4F534A
 STAGE = "upload"
 
 
@@ -88,44 +84,6 @@ def check_mesh_upload(data: bytes, filename: str) -> str:
 
 
 def check_gltf_header(data: bytes, fmt: str) -> None:
-    """Refuse a GLB whose length disagrees with its header, and any buffer or image URI
-    that is not a ``data:`` URI (``file:``, ``http:``, relative paths)."""
-    header = _gltf_json(data, fmt)
-    for kind in ("buffers", "images"):
-        entries = header.get(kind, [])
-        for i, entry in enumerate(entries if isinstance(entries, list) else []):
-            uri = entry.get("uri") if isinstance(entry, dict) else None
-            if uri is not None and not (isinstance(uri, str) and uri.startswith("data:")):
-                raise ExternalReference(
-                    f"glTF {kind[:-1]} {i} refers to external URI {str(uri)[:200]!r}; only "
-                    "self-contained files (GLB or data: URIs) are accepted", stage=STAGE,
-                )
-
-
-def _gltf_json(data: bytes, fmt: str) -> dict[str, Any]:
-    """The JSON of a .gltf, or the JSON chunk of a complete .glb."""
-    try:
-        if fmt == "gltf":
-            value = json.loads(data.decode("utf-8-sig"))
-        else:
-            value = json.loads(_glb_json_chunk(data).decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise UnreadableMesh(f"cannot read the {fmt} header: {exc}", stage=STAGE) from exc
-    if not isinstance(value, dict):
-        raise UnreadableMesh(f"{fmt} header is not a JSON object", stage=STAGE)
-    return value
-
-
-def _glb_json_chunk(data: bytes) -> bytes:
-    """JSON chunk bytes of a GLB whose declared length matches the upload."""
-    if len(data) < GLB_HEADER_BYTES + GLB_CHUNK_HEADER_BYTES or not data.startswith(GLB_MAGIC):
-        raise ValueError(f"GLB too short for its header ({len(data)} bytes)")
-    _, declared = struct.unpack_from("<II", data, 4)
-    if declared != len(data):
-        raise ValueError(f"GLB header declares {declared} bytes but the upload has {len(data)} "
-                         "(truncated or padded)")
-    length, kind = struct.unpack_from("<II", data, GLB_HEADER_BYTES)
-    start = GLB_HEADER_BYTES + GLB_CHUNK_HEADER_BYTES
-    if kind != GLB_JSON_CHUNK or start + length > len(data):
-        raise ValueError("first GLB chunk is not a complete JSON chunk")
-    return data[start:start + length]
+    """Refuse an incomplete GLB and any buffer or image URI that is not a base64 ``data:``
+    URI (the pipeline's own check, see :func:`autoragdoll.pipeline.glb.check_self_contained`)."""
+    glb.check_self_contained(data, fmt, stage=STAGE)

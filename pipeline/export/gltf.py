@@ -32,9 +32,7 @@ The output is deterministic: same input, same bytes.
 
 from __future__ import annotations
 
-import json
 import math
-import struct
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,6 +41,7 @@ import pygltflib as g
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from autoragdoll.pipeline import glb
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     F64,
@@ -68,8 +67,6 @@ UP = np.array([0.0, 1.0, 0.0])
 PARALLEL_TOL = 1e-6  # vectors this close to (anti)parallel are treated as such
 MIN_SHAPE_SIZE = 1e-9  # smallest extent a collider shape may have (degenerate shapes are invalid)
 
-GLB_MAGIC, GLB_VERSION = 0x46546C67, 2
-CHUNK_JSON, CHUNK_BIN = 0x4E4F534A, 0x004E4942
 
 
 def export_glb(
@@ -171,13 +168,7 @@ class _Document:
         self.blob.extend(b"\0" * (-len(self.blob) % ALIGN))
         self.gltf.buffers = [g.Buffer(byteLength=len(self.blob))]
         text = self.gltf.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
-        text += b" " * (-len(text) % ALIGN)
-        total = 12 + 8 + len(text) + 8 + len(self.blob)
-        return b"".join([
-            struct.pack("<III", GLB_MAGIC, GLB_VERSION, total),
-            struct.pack("<II", len(text), CHUNK_JSON), text,
-            struct.pack("<II", len(self.blob), CHUNK_BIN), bytes(self.blob),
-        ])
+        return glb.pack(text, bytes(self.blob))
 
 
 # ---------------------------------------------------------------- skeleton and mesh
@@ -485,10 +476,9 @@ def _collision_filters(doll: Ragdoll) -> list[dict[str, Any]]:
     return out
 
 
-def read_json(glb: bytes) -> dict[str, Any]:
+def read_json(data: bytes) -> dict[str, Any]:
     """The JSON chunk of a GLB, parsed (for tests and diagnostics)."""
-    (length,) = struct.unpack_from("<I", glb, 12)
-    return dict(json.loads(glb[20:20 + length].decode("utf-8")))
+    return glb.read_json(data)
 
 
 __all__ = ["export_glb", "up_rotation", "inverse_bind_matrices", "float32_weights",

@@ -357,15 +357,40 @@ def test_glb_external_second_buffer_rejected(monkeypatch: pytest.MonkeyPatch) ->
         mesh_io.load_mesh(_glb_with_extra_buffer("data:,abcd"), file_type="glb", options=OPTS)
 
 
-def test_gltf_external_image_skipped(monkeypatch: pytest.MonkeyPatch, refused: list[str]) -> None:
-    images = {"images": [{"uri": "file:///etc/passwd"}, {"uri": "tex.png"}],
-              "textures": [{"source": 0}, {"source": 1}]}
+@pytest.mark.parametrize("uri", ["file:///etc/passwd", "tex.png"])
+def test_gltf_external_image_rejected(monkeypatch: pytest.MonkeyPatch, refused: list[str],
+                                      uri: str) -> None:
+    """The same answer as the service's upload check: an image outside the file is refused."""
+    images = {"images": [{"uri": uri}], "textures": [{"source": 0}]}
     data = _box_gltf(extra=images)
     spy = _AccessSpy(monkeypatch)
-    mesh = mesh_io.load_mesh(data, file_type="gltf", options=OPTS)
+    with pytest.raises(errors.ExternalReference, match="image 0"):
+        mesh_io.load_mesh(data, file_type="gltf", options=OPTS)
     spy.assert_untouched()
-    assert set(refused) <= {"file:///etc/passwd", "tex.png"}
-    assert len(mesh.faces) == 12
+    assert refused == []
+
+
+def test_gltf_inline_image_is_kept() -> None:
+    png = "data:image/png;base64," + base64.b64encode(b"\x89PNG\r\n\x1a\n").decode()
+    data = _box_gltf(extra={"images": [{"uri": png}], "textures": [{"source": 0}]})
+    assert len(mesh_io.load_mesh(data, file_type="gltf", options=OPTS).faces) == 12
+
+
+def test_service_and_pipeline_give_the_same_answer() -> None:
+    """One check: the upload validation and the loader refuse the same glTF the same way."""
+    from autoragdoll.service.validation import check_gltf_header
+
+    for data, fmt, error in (
+        (_box_gltf(buffer_uri="x.bin"), "gltf", errors.ExternalReference),
+        (_glb_with_extra_buffer("data:,abcd"), "glb", errors.UnreadableMesh),
+        (_bytes(trimesh.creation.box().export(file_type="glb")) + b"\0" * 4, "glb",
+         errors.UnreadableMesh),
+    ):
+        with pytest.raises(error) as upload:
+            check_gltf_header(data, fmt)
+        with pytest.raises(error) as loading:
+            mesh_io.load_mesh(data, file_type=fmt, options=OPTS)
+        assert upload.value.detail == loading.value.detail
 
 
 def test_resolver_refuses_everything() -> None:

@@ -3,6 +3,7 @@ documents, headers, listing, cancel/delete, CORS, and the committed OpenAPI spec
 
 from __future__ import annotations
 
+import base64
 import json
 import struct
 import threading
@@ -30,7 +31,8 @@ def _glb() -> bytes:
 
 def _gltf_with_uri(kind: str, uri: str) -> bytes:
     """A .gltf whose buffer (or image) refers to ``uri``."""
-    doc = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": 12, "uri": "data:,"}]}
+    inline = "data:application/octet-stream;base64," + base64.b64encode(bytes(12)).decode()
+    doc = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": 12, "uri": inline}]}
     if kind == "buffers":
         doc["buffers"] = [{"byteLength": 12, "uri": uri}]
     else:
