@@ -55,6 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     from autoragdoll.service import serve
 
     serve.add_serve_parser(sub)
+    serve.add_worker_parser(sub)
     serve.add_submit_parser(sub)
     return p
 

@@ -20,6 +20,7 @@ SERVICE_ERRORS: dict[str, tuple[str, int]] = {
     "internal-error": ("Internal error", 500),
     "queue-unavailable": ("Job queue unavailable", 503),
     "store-unavailable": ("Job store unavailable", 503),
+    "storage-unavailable": ("Artifact store unavailable", 503),
     "not-found": ("Not found", 404),
     "invalid-filename": ("Invalid file name", 400),
     "invalid-request": ("Invalid request", 422),

@@ -1,4 +1,5 @@
-"""``autoragdoll serve`` (API plus a real Celery worker) and ``autoragdoll submit`` (bulk).
+"""``autoragdoll serve`` (API plus a real Celery worker), ``autoragdoll worker`` (a worker
+alone) and ``autoragdoll submit`` (bulk).
 
 ``serve`` with no ``AUTORAGDOLL_REDIS_URL`` is the embedded mode: the queue is kombu's
 SQLAlchemy transport on ``DATA/broker.sqlite`` and the job store ``DATA/jobs.sqlite``.
@@ -39,6 +40,31 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="API only (workers run elsewhere, sharing Redis)")
     p.set_defaults(func=cmd_serve)
     return p
+
+
+def add_worker_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``worker`` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "worker", help="run a queue worker only (no API), e.g. on another machine",
+        description="A Celery worker on AUTORAGDOLL_REDIS_URL's queue. With "
+                    "AUTORAGDOLL_ARTIFACT_STORE=s3://... it needs no shared disk: inputs come "
+                    "from the store and artifacts go there.")
+    p.add_argument("--data-dir", type=Path, help="data directory (AUTORAGDOLL_DATA_DIR)")
+    p.add_argument("--workers", type=int, help="worker pool processes (AUTORAGDOLL_WORKER_CONCURRENCY)")
+    p.set_defaults(func=cmd_worker)
+    return p
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    """Replace this process with the Celery worker (signals go straight to Celery)."""
+    settings = _apply_overrides(args)
+    if settings.embedded:
+        log.warning("no AUTORAGDOLL_REDIS_URL: this worker serves the SQLite queue in %s only",
+                    settings.data_dir)
+    command = worker_command(settings)
+    sys.stdout.flush()
+    os.execv(command[0], command)
+    return 0  # not reached
 
 
 def add_submit_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -188,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="autoragdoll")
     sub = parser.add_subparsers(dest="command", required=True)
     add_serve_parser(sub)
+    add_worker_parser(sub)
     add_submit_parser(sub)
     args = parser.parse_args(argv)
     return int(args.func(args))

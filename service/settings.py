@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MIB = 1024 * 1024
+S3_MIN_PART_BYTES = 5 * MIB  # S3's smallest multipart part (all but the last)
+S3_SCHEME = "s3://"
 DEFAULT_RETENTION_S = 24 * 3600.0
 DEFAULT_ORPHAN_GRACE_S = 3600.0
 # Room left for multipart boundaries, headers and the options field on top of the file limit.
@@ -26,6 +28,18 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("data"), description="Inputs, artifacts and embedded queue/store.")
     redis_url: str | None = Field(
         None, description="Redis for broker and job store; unset = embedded SQLite mode."
+    )
+    artifact_store: str | None = Field(
+        None, description="s3://BUCKET[/PREFIX] for inputs and artifacts; unset = DATA_DIR/jobs.",
+    )
+    s3_endpoint_url: str | None = Field(
+        None, description="Endpoint of an S3-compatible server; unset = AWS S3.",
+    )
+    s3_region: str | None = Field(
+        None, description="S3 region; unset = the AWS chain (AWS_DEFAULT_REGION), else us-east-1.",
+    )
+    s3_part_bytes: int = Field(
+        8 * MIB, ge=S3_MIN_PART_BYTES, description="Multipart part size of large uploads to S3.",
     )
     key_prefix: str = Field("autoragdoll", description="Prefix of every Redis key.")
     queue: str = Field("autoragdoll", description="Celery queue name.")
@@ -57,6 +71,31 @@ class Settings(BaseSettings):
         0.0, ge=0,
         description="TEST ONLY: seconds the worker sleeps before each stage (kill/cancel tests).",
     )
+    test_artifact_delay_s: float = Field(
+        0.0, ge=0,
+        description="TEST ONLY: seconds the worker sleeps before storing each artifact.",
+    )
+
+    @field_validator("artifact_store")
+    @classmethod
+    def _store_url(cls, value: str | None) -> str | None:
+        if not value:
+            return None
+        bucket = value.removeprefix(S3_SCHEME).split("/", 1)[0]
+        if not value.startswith(S3_SCHEME) or not bucket:
+            raise ValueError(f"artifact_store must be s3://BUCKET[/PREFIX], got {value!r}")
+        return value
+
+    @property
+    def s3_bucket(self) -> str:
+        """Bucket of ``artifact_store``."""
+        return (self.artifact_store or "").removeprefix(S3_SCHEME).split("/", 1)[0]
+
+    @property
+    def s3_prefix(self) -> str:
+        """Key prefix of ``artifact_store`` ("" or ending in "/")."""
+        rest = (self.artifact_store or "").removeprefix(S3_SCHEME).partition("/")[2].strip("/")
+        return rest + "/" if rest else ""
 
     @model_validator(mode="after")
     def _limits_ordered(self) -> Settings:

@@ -2,7 +2,11 @@
 
 :class:`LocalStorage` keeps ``ROOT/<job id>/<name>`` files, each written to a temp file in the
 same directory, fsynced and renamed into place, so a reader never sees a partial file and a
-rerun overwrites atomically. An S3-compatible store can implement the same :class:`Storage`.
+rerun overwrites atomically. :class:`S3Storage` keeps ``PREFIX<job id>/<name>`` objects in a
+bucket of any S3-compatible store (``AUTORAGDOLL_ARTIFACT_STORE=s3://BUCKET[/PREFIX]``): each blob
+is uploaded under a temporary key (one PUT, or a multipart upload when large) and published by
+a server-side copy to its final name, so a reader never sees a partial object. A store that
+cannot be reached raises :class:`StorageUnavailable` (an OSError) everywhere.
 """
 
 from __future__ import annotations
@@ -12,9 +16,9 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Protocol
+from typing import BinaryIO, Protocol
 
-from autoragdoll.service.atomic import TEMP_PREFIX, write_atomic
+from autoragdoll.service.atomic import TEMP_PREFIX, write_atomic, write_stream_atomic
 from autoragdoll.service.settings import Settings
 
 READ_CHUNK_BYTES = 256 * 1024
@@ -26,11 +30,33 @@ def input_name(file_type: str) -> str:
     return f"{INPUT_NAME}.{file_type}"
 
 
+def check_job_id(job_id: str) -> str:
+    """``job_id`` when it is alphanumeric (so it is safe as a directory or key part)."""
+    if not job_id.isalnum():
+        raise ValueError(f"job id must be alphanumeric, got {job_id!r}")
+    return job_id
+
+
+def check_name(name: str) -> str:
+    """``name`` when it is a plain file name that is not a temp name."""
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise ValueError(f"blob name must be a plain file name, got {name!r}")
+    return name
+
+
+class StorageUnavailable(OSError):
+    """The blob store cannot be reached (or answers with a server error) right now."""
+
+
 class Storage(Protocol):
     """Per-job named blobs. Names are fixed by the service, never taken from a client."""
 
     def put(self, job_id: str, name: str, data: bytes) -> None:
         """Store ``data`` atomically under ``name`` (replacing any previous blob)."""
+
+    def put_file(self, job_id: str, name: str, fileobj: BinaryIO) -> int:
+        """Stream ``fileobj`` (from its current position) atomically into ``name``; returns
+        the bytes written."""
 
     def get(self, job_id: str, name: str) -> bytes:
         """The whole blob; FileNotFoundError when absent."""
@@ -65,17 +91,16 @@ class LocalStorage:
         self.root.mkdir(parents=True, exist_ok=True)
 
     def _dir(self, job_id: str) -> Path:
-        if not job_id.isalnum():
-            raise ValueError(f"job id must be alphanumeric, got {job_id!r}")
-        return self.root / job_id
+        return self.root / check_job_id(job_id)
 
     def _path(self, job_id: str, name: str) -> Path:
-        if "/" in name or "\\" in name or name.startswith("."):
-            raise ValueError(f"blob name must be a plain file name, got {name!r}")
-        return self._dir(job_id) / name
+        return self._dir(job_id) / check_name(name)
 
     def put(self, job_id: str, name: str, data: bytes) -> None:
         write_atomic(self._path(job_id, name), data)
+
+    def put_file(self, job_id: str, name: str, fileobj: BinaryIO) -> int:
+        return write_stream_atomic(self._path(job_id, name), fileobj)
 
     def get(self, job_id: str, name: str) -> bytes:
         return self._path(job_id, name).read_bytes()
@@ -126,5 +151,10 @@ class LocalStorage:
 
 
 def open_storage(settings: Settings) -> Storage:
-    """The storage the settings select (a local directory under data_dir)."""
+    """The storage the settings select: the S3 bucket of ``artifact_store``, else a local
+    directory under data_dir."""
+    if settings.artifact_store:
+        from autoragdoll.service.s3storage import S3Storage
+
+        return S3Storage.from_settings(settings)
     return LocalStorage(settings.storage_dir)

@@ -23,6 +23,7 @@ from autoragdoll.service.jobstore import (
     CANCELED,
     FAILED,
     FINAL,
+    QUEUED,
     RUNNING,
     SUCCEEDED,
     UNFINISHED,
@@ -31,7 +32,7 @@ from autoragdoll.service.jobstore import (
 )
 from autoragdoll.service.problems import error_record, service_error
 from autoragdoll.service.settings import Settings
-from autoragdoll.service.storage import Storage, input_name
+from autoragdoll.service.storage import Storage, StorageUnavailable, input_name
 
 TOKEN_BYTES = 8
 
@@ -66,7 +67,19 @@ def run_job(job_id: str, *, store: JobStore, storage: Storage, settings: Setting
     )
     if claimed is None:
         return "not-claimed"
-    return _execute(claimed, token, store=store, storage=storage, settings=settings)
+    try:
+        return _execute(claimed, token, store=store, storage=storage, settings=settings)
+    except StorageUnavailable:
+        _requeue(store, claimed, token)
+        raise
+
+
+def _requeue(store: JobStore, job: JobRecord, token: str) -> None:
+    """Give a job back to the queue when the artifact store failed under it (not the job's
+    fault, so the attempt does not count); the task retries it later."""
+    store.update(job.id, expect={RUNNING}, token=token, changes={
+        "status": QUEUED, "token": "", "stage": None, "stage_index": 0,
+        "attempts": max(job.attempts - 1, 0)})
 
 
 def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
@@ -82,6 +95,8 @@ def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
     except Canceled:
         _finish(store, job.id, token, settings, status=CANCELED)
         return "canceled"
+    except StorageUnavailable:
+        raise
     except SoftTimeLimitExceeded:
         cur = store.get(job.id)
         _finish(store, job.id, token, settings, status=FAILED,
@@ -90,7 +105,8 @@ def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
     except Exception as exc:  # every failure becomes the job's typed error record
         _finish(store, job.id, token, settings, status=FAILED, error=error_record(exc))
         return "failed"
-    artifacts = _store_artifacts(job.id, result.artifacts, storage)
+    artifacts = _store_artifacts(job.id, result.artifacts, storage,
+                                 delay_s=settings.test_artifact_delay_s)
     done = _finish(store, job.id, token, settings, status=SUCCEEDED, artifacts=artifacts,
                    timings=dict(result.timings))
     return "succeeded" if done else "superseded"
@@ -134,11 +150,13 @@ def _progress_hook(job_id: str, token: str, store: JobStore, settings: Settings)
     return hook
 
 
-def _store_artifacts(job_id: str, artifacts: dict[str, bytes], storage: Storage
-                     ) -> dict[str, dict[str, Any]]:
+def _store_artifacts(job_id: str, artifacts: dict[str, bytes], storage: Storage, *,
+                     delay_s: float = 0.0) -> dict[str, dict[str, Any]]:
     """Write every artifact atomically; returns name -> {size, sha256}."""
     out: dict[str, dict[str, Any]] = {}
     for name, data in sorted(artifacts.items()):
+        if delay_s:
+            time.sleep(delay_s)
         storage.put(job_id, name, data)
         out[name] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
     return out

@@ -10,11 +10,13 @@ from celery import Task
 
 from autoragdoll.service.jobstore import JobStore, open_store
 from autoragdoll.service.queue import TASK_RUN_JOB
-from autoragdoll.service.storage import Storage, open_storage
+from autoragdoll.service.storage import Storage, StorageUnavailable, open_storage
 from autoragdoll.worker import runner
 from autoragdoll.worker.celery_app import app, settings
 
 log = logging.getLogger(__name__)
+STORAGE_RETRY_BASE_S = 1.0
+STORAGE_RETRY_MAX_S = 30.0
 
 
 @functools.cache
@@ -44,7 +46,13 @@ class JobTask(Task):
 
 
 @app.task(name=TASK_RUN_JOB, base=JobTask, acks_late=True, reject_on_worker_lost=True,
-          ignore_result=True)
-def run_job(job_id: str) -> str:
-    """Run one delivery of the job; the job store records everything."""
-    return runner.run_job(job_id, store=_store(), storage=_storage(), settings=settings)
+          ignore_result=True, bind=True, max_retries=None)
+def run_job(self: Task, job_id: str) -> str:
+    """Run one delivery of the job; the job store records everything. While the artifact
+    store is unreachable the job goes back to queued and the task retries with backoff."""
+    try:
+        return runner.run_job(job_id, store=_store(), storage=_storage(), settings=settings)
+    except StorageUnavailable as exc:
+        delay = min(STORAGE_RETRY_BASE_S * 2 ** self.request.retries, STORAGE_RETRY_MAX_S)
+        log.warning("job %s: artifact store unavailable (%s); retrying in %g s", job_id, exc, delay)
+        raise self.retry(exc=exc, countdown=delay) from exc

@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.service.api.schemas import Problem
 from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, error_record, problem
+from autoragdoll.service.storage import StorageUnavailable
 from autoragdoll.service.validation import InvalidUpload
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,11 @@ def install(app: FastAPI) -> None:
     async def _invalid(_: Request, exc: InvalidUpload) -> JSONResponse:
         extra = {"errors": exc.errors} if exc.errors else {}
         return problem_response(problem(exc.code, exc.detail, **extra))
+
+    @app.exception_handler(StorageUnavailable)
+    async def _storage(_: Request, exc: StorageUnavailable) -> JSONResponse:
+        log.warning("artifact store unavailable: %s", exc)
+        return problem_response(problem("storage-unavailable", str(exc)), {"Retry-After": "5"})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:

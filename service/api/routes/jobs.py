@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
-from typing import Annotated
+from typing import Annotated, BinaryIO
 
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
@@ -81,18 +81,20 @@ async def create_job(
     fmt = await run_in_threadpool(check_mesh_upload, data, filename)
     job = JobRecord(id=new_job_id(), status=QUEUED, filename=filename, file_type=fmt,
                     size=len(data), options=opts.model_dump(mode="json"), created_at=time.time())
-    await run_in_threadpool(_accept, job, data, store, storage, queue, settings)
+    del data  # the input is streamed into the storage from the spooled upload
+    await file.seek(0)
+    await run_in_threadpool(_accept, job, file.file, store, storage, queue, settings)
     return job_json_response(store.get(job.id) or job, request, settings, status_code=202,
                              extra={"Location": job_path(job.id)})
 
 
-def _accept(job: JobRecord, data: bytes, store: StoreDep, storage: StorageDep, queue: QueueDep,
+def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageDep, queue: QueueDep,
             settings: SettingsDep) -> None:
     """Store the input, record the job, enqueue it; a job that cannot be enqueued fails.
 
     When the record cannot be written the input is deleted again (the orphan sweep of
     :mod:`autoragdoll.service.retention` catches what a crash between the two steps leaves)."""
-    storage.put(job.id, input_name(job.file_type), data)
+    storage.put_file(job.id, input_name(job.file_type), upload)
     try:
         store.create(job)
     except Exception as exc:  # store down: no job exists, so neither may its input
