@@ -114,12 +114,12 @@ class S3Storage:
 
     # writing ---------------------------------------------------------------------------
     def ensure_bucket(self) -> None:
-        """Create the bucket when it does not exist yet (once per process)."""
+        """Create the bucket when it does not exist yet (checked once per process, one try)."""
         if self._bucket_ok:
             return
         with translated(f"bucket {self.bucket}"):
             try:
-                self.client.head_bucket(Bucket=self.bucket)
+                self.probe.head_bucket(Bucket=self.bucket)
             except ClientError as exc:
                 if str(exc.response.get("Error", {}).get("Code")) not in {"404", *_NO_BUCKET}:
                     raise
@@ -127,11 +127,11 @@ class S3Storage:
         self._bucket_ok = True
 
     def _create_bucket(self) -> None:
-        region = self.client.meta.region_name
+        region = self.probe.meta.region_name
         extra = ({} if region in (None, DEFAULT_REGION)
                  else {"CreateBucketConfiguration": {"LocationConstraint": region}})
         try:
-            self.client.create_bucket(Bucket=self.bucket, **extra)
+            self.probe.create_bucket(Bucket=self.bucket, **extra)
             log.info("created bucket %s", self.bucket)
         except ClientError as exc:  # made meanwhile by another process
             if str(exc.response.get("Error", {}).get("Code")) not in {
@@ -234,6 +234,7 @@ class S3Storage:
     def ping(self) -> None:
         """Write and delete a small object (one try each, for /readyz): the store is
         reachable and writable."""
+        self.ensure_bucket()
         key = f"{self.prefix}{TEMP_PREFIX}ping-{secrets.token_hex(TEMP_TOKEN_BYTES)}"
         with translated("ping"):
             self.probe.put_object(Bucket=self.bucket, Key=key, Body=b"")
