@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness module
 
+from s3_stack import s3_session  # noqa: E402
 from service_stack import (  # noqa: E402
     ApiServer,
     Deployment,
@@ -59,3 +60,9 @@ def deployment(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iter
         api.stop()
         worker.stop()
         delete_prefix(redis_url, kwargs["key_prefix"])
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A real S3 store: CI's SeaweedFS, else a private ``weed server -s3`` for the session."""
+    yield from s3_session(tmp_path_factory.mktemp("seaweedfs"))

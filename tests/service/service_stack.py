@@ -203,16 +203,20 @@ def env_of(kwargs: dict[str, Any]) -> dict[str, str]:
 class Worker:
     """``celery -A autoragdoll.worker.celery_app worker --pool=prefork`` as a subprocess."""
 
-    def __init__(self, kwargs: dict[str, Any], log_path: Path, concurrency: int = 1) -> None:
+    def __init__(self, kwargs: dict[str, Any], log_path: Path, concurrency: int = 1,
+                 command: list[str] | None = None) -> None:
         self.kwargs, self.log_path, self.concurrency = kwargs, log_path, concurrency
+        self.command = command
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> Worker:
-        cmd = [sys.executable, "-m", "celery", "-A", "autoragdoll.worker.celery_app", "worker",
-               "--pool=prefork", f"--concurrency={self.concurrency}", "-Q", self.kwargs["queue"],
-               "--without-mingle", "--without-gossip", "--without-heartbeat", "--loglevel=INFO",
-               "--hostname", f"{self.kwargs['queue']}-{secrets.token_hex(3)}@%h"]
+        cmd = self.command or [
+            sys.executable, "-m", "celery", "-A", "autoragdoll.worker.celery_app", "worker",
+            "--pool=prefork", f"--concurrency={self.concurrency}", "-Q", self.kwargs["queue"],
+            "--without-mingle", "--without-gossip", "--without-heartbeat", "--loglevel=INFO",
+            "--hostname", f"{self.kwargs['queue']}-{secrets.token_hex(3)}@%h"]
         start = self.log_path.stat().st_size if self.log_path.exists() else 0
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
         self.proc = subprocess.Popen(cmd, cwd=code_snapshot(), env=env_of(self.kwargs), stdout=log,
                                      stderr=subprocess.STDOUT, start_new_session=True)

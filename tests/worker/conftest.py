@@ -12,6 +12,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))  # shared harness
 
+from s3_stack import s3_session  # noqa: E402
 from service_stack import Stack, delete_prefix, redis_session, settings_kwargs  # noqa: E402
 
 
@@ -59,3 +60,9 @@ def make_stack(request: pytest.FixtureRequest, tmp_path: Path,
                 delete_prefix(stack.settings.redis_url, stack.settings.key_prefix)
             except Exception:  # a private Redis already stopped by its test
                 pass
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A real S3 store: CI's SeaweedFS, else a private ``weed server -s3`` for the session."""
+    yield from s3_session(tmp_path_factory.mktemp("seaweedfs"))
