@@ -1,10 +1,18 @@
-# Production layout: API, scalable workers, Redis (AOF, noeviction), shared artifacts volume.
-#   docker compose up -d                      # api, 2 workers, redis
+# Production layout: API, scalable workers, Redis (AOF, noeviction) and an S3-compatible
+# store (SeaweedFS). The api and worker containers are stateless (read-only root, /tmp only):
+# inputs and artifacts live in the bucket, so workers on other machines need no shared disk.
+#   docker compose up -d                      # api, 2 workers, redis, s3
 #   docker compose up -d --scale worker=4     # any number of workers
+# Set S3_ACCESS_KEY / S3_SECRET_KEY in the environment (or .env) for real credentials.
 # tests/service/test_compose.py checks the properties below; keep them in step.
 x-env: &env
   AUTORAGDOLL_REDIS_URL: redis://redis:6379/0
-  AUTORAGDOLL_DATA_DIR: /data
+  AUTORAGDOLL_ARTIFACT_STORE: s3://autoragdoll/jobs
+  AUTORAGDOLL_S3_ENDPOINT_URL: http://s3:8333
+  AWS_ACCESS_KEY_ID: ${S3_ACCESS_KEY:-autoragdoll}
+  AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:-change-me-autoragdoll}
+  AWS_DEFAULT_REGION: us-east-1
+  AUTORAGDOLL_DATA_DIR: /tmp/autoragdoll
   AUTORAGDOLL_QUEUE: autoragdoll
   AUTORAGDOLL_RETENTION_S: "86400"
   AUTORAGDOLL_MAX_UPLOAD_BYTES: "268435456"
@@ -30,6 +38,24 @@ services:
       retries: 10
     restart: unless-stopped
 
+  s3:
+    image: chrislusf/seaweedfs:4.48
+    # master + volume + filer + S3 gateway in one process; the admin identity comes from
+    # AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY.
+    command: ["server", "-dir=/data", "-s3", "-s3.port=8333", "-s3.port.iceberg=0",
+              "-s3.port.lance=0", "-master.volumeSizeLimitMB=1024"]
+    environment:
+      AWS_ACCESS_KEY_ID: ${S3_ACCESS_KEY:-autoragdoll}
+      AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:-change-me-autoragdoll}
+    volumes:
+      - s3-data:/data
+    healthcheck:  # the S3 gateway's own health endpoint
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8333/healthz"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
   api:
     build: .
     image: autoragdoll:latest
@@ -37,10 +63,13 @@ services:
     environment: *env
     ports:
       - "8000:8000"
-    volumes:
-      - artifacts:/data
+    read_only: true
+    tmpfs:
+      - /tmp
     depends_on:
       redis:
+        condition: service_healthy
+      s3:
         condition: service_healthy
     healthcheck:  # /readyz: broker, job store and storage reachable (503 otherwise)
       test: ["CMD", "python", "-c",
@@ -58,10 +87,13 @@ services:
               "--concurrency=1", "-Q", "autoragdoll", "--without-mingle", "--without-gossip",
               "--loglevel=INFO"]
     environment: *env
-    volumes:
-      - artifacts:/data
+    read_only: true
+    tmpfs:
+      - /tmp
     depends_on:
       redis:
+        condition: service_healthy
+      s3:
         condition: service_healthy
     deploy:
       replicas: 2
@@ -76,4 +108,4 @@ services:
 
 volumes:
   redis-data:
-  artifacts:
+  s3-data:

@@ -1,6 +1,7 @@
 """docker-compose.yml and the Dockerfile cannot run here (no Docker engine), so their
-contract is checked statically: Redis with AOF and noeviction, /readyz healthchecks, a
-scalable worker on the API's queue, one shared artifacts volume, limits that satisfy the
+contract is checked statically: Redis with AOF and noeviction, an S3-compatible store on a
+volume, /readyz healthchecks, a scalable worker on the API's queue, stateless api and worker
+containers (no volume, read-only root, the bucket for every file), limits that satisfy the
 settings, and commands that resolve to real entry points."""
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ _DURATION_S = {"ms": 0.001, "s": 1.0, "m": 60.0, "h": 3600.0}
 def mini_yaml(text: str) -> Any:
     """The YAML subset compose files here use: block mappings and sequences, JSON-style flow
     sequences (may span lines), quoted and plain scalars, ``&anchor`` / ``*alias``, comments.
-    Used when PyYAML is not installed (it is not a dependency)."""
+    Used when PyYAML is not installed (it is not a dependency). Booleans are true/false."""
     lines = []
     for raw in text.splitlines():
         stripped = _strip_comment(raw).rstrip()
@@ -93,6 +94,8 @@ def _scalar(text: str, anchors: dict[str, Any]) -> Any:
         return text[1:-1]
     if re.fullmatch(r"-?\d+", text):
         return int(text)
+    if text in ("true", "false"):
+        return text == "true"
     return text
 
 
@@ -127,16 +130,16 @@ def compose() -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def services(compose: dict[str, Any]) -> dict[str, Any]:
-    assert set(compose["services"]) == {"redis", "api", "worker"}
+    assert set(compose["services"]) == {"redis", "s3", "api", "worker"}
     return compose["services"]
 
 
 def test_mini_yaml_reads_the_subset_like_pyyaml() -> None:
     doc = ('x: &e\n  A: "1"\n  B: \'[]\'\ns:\n  r:\n    command: ["a", "--b",\n      "c # d"]\n'
-           '    env: *e\n    n: 3  # comment\n    v:\n      - "x:/y"\n      - z\n')
+           '    env: *e\n    n: 3  # comment\n    v:\n      - "x:/y"\n      - z\n    ro: true\n')
     assert mini_yaml(doc) == {"x": {"A": "1", "B": "[]"}, "s": {"r": {
         "command": ["a", "--b", "c # d"], "env": {"A": "1", "B": "[]"}, "n": 3,
-        "v": ["x:/y", "z"]}}}
+        "v": ["x:/y", "z"], "ro": True}}}
     try:
         import yaml
     except ImportError:
@@ -155,25 +158,43 @@ def test_redis_keeps_every_accepted_job(services: dict[str, Any]) -> None:
     assert "ping" in redis["healthcheck"]["test"]
 
 
-def test_api_and_worker_share_settings_queue_and_artifacts(
+def test_api_and_worker_share_settings_queue_and_the_bucket(
         compose: dict[str, Any], services: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
-    api, worker = services["api"], services["worker"]
+    api, worker, s3 = services["api"], services["worker"], services["s3"]
     assert api["environment"] == worker["environment"]
     env = {k: str(v) for k, v in api["environment"].items()}
     assert env["AUTORAGDOLL_REDIS_URL"].startswith("redis://redis:")
-    for key in [k for k in os.environ if k.startswith("AUTORAGDOLL_")]:
+    for key in [k for k in os.environ if k.startswith(("AUTORAGDOLL_", "AWS_"))]:
         monkeypatch.delenv(key)
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     settings = Settings()  # as the containers read it
     assert not settings.embedded  # validators passed: soft < hard < visibility timeout
     assert flag(worker["command"], "-Q") == settings.queue
-    data_dir = str(settings.data_dir)
-    mounts = [{v.split(":")[0] for v in s["volumes"] if v.split(":")[1] == data_dir}
-              for s in (api, worker)]
-    assert mounts[0] == mounts[1] and len(mounts[0]) == 1, "one shared volume at the data dir"
-    assert mounts[0] <= set(compose["volumes"]), "the artifacts volume must be a named volume"
+    assert settings.artifact_store and settings.s3_bucket
+    s3_port = flag(s3["command"], "-s3.port")
+    assert settings.s3_endpoint_url == f"http://s3:{s3_port}"
+    assert env["AWS_ACCESS_KEY_ID"] and env["AWS_SECRET_ACCESS_KEY"]
+    assert env["AWS_ACCESS_KEY_ID"] == s3["environment"]["AWS_ACCESS_KEY_ID"]
+    assert env["AWS_SECRET_ACCESS_KEY"] == s3["environment"]["AWS_SECRET_ACCESS_KEY"]
+    for service in (api, worker):  # stateless: nothing of theirs outlives the container
+        assert "volumes" not in service
+        assert service["read_only"] is True
+        assert service["tmpfs"] == ["/tmp"] and str(settings.data_dir).startswith("/tmp/")
+        assert service["depends_on"]["s3"]["condition"] == "service_healthy"
     assert seconds(worker["stop_grace_period"]) > settings.hard_time_limit_s
+
+
+def test_s3_store_keeps_its_objects_on_a_volume(compose: dict[str, Any],
+                                                services: dict[str, Any]) -> None:
+    s3 = services["s3"]
+    assert s3["image"].startswith("chrislusf/seaweedfs:")
+    cmd = s3["command"]
+    assert cmd[0] == "server" and "-s3" in cmd
+    data = flag(cmd, "-dir")
+    volume = next(v.split(":")[0] for v in s3["volumes"] if v.split(":")[1] == data)
+    assert volume in compose["volumes"], "the store's data must be a named volume"
+    assert "8333" in " ".join(s3["healthcheck"]["test"])
 
 
 def test_api_is_ready_only_when_its_dependencies_are(services: dict[str, Any]) -> None:
@@ -181,6 +202,7 @@ def test_api_is_ready_only_when_its_dependencies_are(services: dict[str, Any]) -
     probe = " ".join(api["healthcheck"]["test"])
     assert "/readyz" in probe and ":8000/" in probe
     assert api["depends_on"]["redis"]["condition"] == "service_healthy"
+    assert api["depends_on"]["s3"]["condition"] == "service_healthy"
     assert seconds(api["healthcheck"]["timeout"]) < seconds(api["healthcheck"]["interval"])
     assert any(str(p).endswith(":8000") for p in api["ports"])
     cmd = api["command"]

@@ -151,18 +151,18 @@ def test_store_outage_is_503_and_requeues_jobs_until_it_is_back(
     server = SeaweedServer(tmp_path / "private-seaweedfs").start()  # this test stops it
     try:
         store = s3_kwargs(server.endpoint)
-        stack = make_stack(test_stage_delay_s=0.3, max_attempts=2, **store)
+        stack = make_stack(max_attempts=2, **store)
         job_id = submit(stack.http, MESH).json()["id"]
-        wait_running(stack, job_id, min_stage=2)
+        wait_running(stack, job_id, min_stage=1)  # it will meet the outage at its upload
         server.stop()
         ready = stack.http.get("/readyz")
         assert ready.status_code == 503 and ready.json()["checks"]["storage"] != "ok"
         refused = submit(stack.http, MESH)
         assert refused.status_code == 503
         assert refused.json()["type"] == problem_type("storage-unavailable")
-        wait_for(lambda: "artifact store unavailable" in stack.worker.log(), 60,
+        wait_for(lambda: "artifact store unavailable" in stack.worker.log(), 90,
                  interval=0.2, what="the worker to meet the outage")
-        time.sleep(2.0)  # a retry or two against the dead store
+        wait_for(lambda: record(stack, job_id).status == "queued", 30, what="the job requeued")
         job = record(stack, job_id)
         assert job.status in ("queued", "running") and job.error is None, job
         assert job.attempts <= 1  # outages do not use up the job's attempts
