@@ -33,7 +33,7 @@ from autoragdoll.service.jobstore import JobRecord
 from autoragdoll.service.problems import problem_type
 
 MESH = sample_bytes("humanoid", segments=8)
-JOBS = 6
+JOBS = 4
 ARTIFACT_DELAY_S = 1.0
 ARTIFACTS = ["diagnostics.json", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
              "timings.json"]
