@@ -17,7 +17,9 @@ from s3_stack import client, delete_all, keys, pending_uploads, s3_kwargs
 from service_stack import free_port, sample_bytes, settings_kwargs, submit
 
 from autoragdoll.service.app import create_app
+from autoragdoll.service.jobstore import JobRecord, new_job_id, open_store
 from autoragdoll.service.problems import problem_type
+from autoragdoll.service.retention import sweep, sweep_orphans
 from autoragdoll.service.s3storage import S3Storage
 from autoragdoll.service.settings import MIB, Settings
 from autoragdoll.service.storage import LocalStorage, Storage, StorageUnavailable, open_storage
@@ -150,3 +152,27 @@ def test_api_answers_503_while_the_store_is_unreachable(tmp_path: Path) -> None:
         assert answer.json()["type"] == problem_type("storage-unavailable")
         assert "Retry-After" in answer.headers
         assert api.get("/v1/jobs").json()["items"] == []  # nothing half-accepted
+
+
+def test_retention_and_orphan_sweep_work_on_the_bucket(s3_endpoint: str, tmp_path: Path) -> None:
+    """Expired jobs lose their objects; objects no record owns go after the grace period;
+    a young orphan (a submission in flight) and a live job stay."""
+    store_url = s3_kwargs(s3_endpoint)
+    settings = Settings(**settings_kwargs(tmp_path / "data", None, **store_url))
+    store, storage = open_store(settings), open_storage(settings)
+    now = time.time()
+    ids = {name: new_job_id(now - 10) for name in ("live", "expired", "orphan")}
+    for name, job_id in ids.items():
+        storage.put(job_id, "input.obj", b"v 0 0 0\n")
+        if name != "orphan":
+            expires = now - 1 if name == "expired" else now + 3600
+            store.create(JobRecord(id=job_id, status="queued", filename="a.obj", file_type="obj",
+                                   size=8, options={}, created_at=now))
+            store.update(job_id, expect={"queued"}, changes={"status": "succeeded",
+                                                               "expires_at": expires})
+    assert sweep_orphans(store, storage, grace_s=3600) == 0  # all younger than the grace
+    assert sweep(store, storage) == 1
+    assert sweep_orphans(store, storage, grace_s=0.0, now=now + 5) == 1
+    left = keys(s3_endpoint, store_url["artifact_store"])
+    assert left == [f"{ids['live']}/input.obj"]
+    delete_all(s3_endpoint, store_url["artifact_store"])
