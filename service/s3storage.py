@@ -20,6 +20,7 @@ import hashlib
 import io
 import logging
 import secrets
+import time
 from collections.abc import Iterator
 from typing import Any, BinaryIO
 
@@ -83,9 +84,11 @@ class S3Storage:
     """:class:`autoragdoll.service.storage.Storage` on one bucket and key prefix."""
 
     def __init__(self, client: Any, bucket: str, prefix: str = "", *,
-                 part_bytes: int = 8 * 1024 * 1024, probe_client: Any = None) -> None:
+                 part_bytes: int = 8 * 1024 * 1024, probe_client: Any = None,
+                 publish_delay_s: float = 0.0) -> None:
         self.client, self.bucket, self.prefix = client, bucket, prefix
         self.probe = probe_client or client
+        self.publish_delay_s = publish_delay_s  # tests only: a window to kill a writer in
         self.transfer = TransferConfig(multipart_threshold=part_bytes,
                                        multipart_chunksize=part_bytes,
                                        max_concurrency=TRANSFER_THREADS)
@@ -94,7 +97,8 @@ class S3Storage:
     @classmethod
     def from_settings(cls, settings: Settings) -> S3Storage:
         return cls(make_client(settings), settings.s3_bucket, settings.s3_prefix,
-                   part_bytes=settings.s3_part_bytes, probe_client=make_client(settings, 1))
+                   part_bytes=settings.s3_part_bytes, probe_client=make_client(settings, 1),
+                   publish_delay_s=settings.test_publish_delay_s)
 
     # keys ------------------------------------------------------------------------------
     def _job_prefix(self, job_id: str) -> str:
@@ -157,6 +161,8 @@ class S3Storage:
         with translated(f"upload {final}"):
             self.client.upload_fileobj(fileobj, self.bucket, temp, ExtraArgs=extra,
                                        Config=self.transfer)
+            if self.publish_delay_s:
+                time.sleep(self.publish_delay_s)
             self.client.copy({"Bucket": self.bucket, "Key": temp}, self.bucket, final,
                              Config=self.transfer)
             self.client.delete_object(Bucket=self.bucket, Key=temp)

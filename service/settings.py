@@ -71,9 +71,10 @@ class Settings(BaseSettings):
         0.0, ge=0,
         description="TEST ONLY: seconds the worker sleeps before each stage (kill/cancel tests).",
     )
-    test_artifact_delay_s: float = Field(
+    test_publish_delay_s: float = Field(
         0.0, ge=0,
-        description="TEST ONLY: seconds the worker sleeps before storing each artifact.",
+        description="TEST ONLY: seconds S3 storage waits between uploading a blob's temporary "
+                    "key and publishing it (kill tests).",
     )
 
     @field_validator("artifact_store")

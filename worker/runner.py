@@ -105,8 +105,7 @@ def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
     except Exception as exc:  # every failure becomes the job's typed error record
         _finish(store, job.id, token, settings, status=FAILED, error=error_record(exc))
         return "failed"
-    artifacts = _store_artifacts(job.id, result.artifacts, storage,
-                                 delay_s=settings.test_artifact_delay_s)
+    artifacts = _store_artifacts(job.id, result.artifacts, storage)
     done = _finish(store, job.id, token, settings, status=SUCCEEDED, artifacts=artifacts,
                    timings=dict(result.timings))
     return "succeeded" if done else "superseded"
@@ -150,13 +149,11 @@ def _progress_hook(job_id: str, token: str, store: JobStore, settings: Settings)
     return hook
 
 
-def _store_artifacts(job_id: str, artifacts: dict[str, bytes], storage: Storage, *,
-                     delay_s: float = 0.0) -> dict[str, dict[str, Any]]:
+def _store_artifacts(job_id: str, artifacts: dict[str, bytes], storage: Storage
+                     ) -> dict[str, dict[str, Any]]:
     """Write every artifact atomically; returns name -> {size, sha256}."""
     out: dict[str, dict[str, Any]] = {}
     for name, data in sorted(artifacts.items()):
-        if delay_s:
-            time.sleep(delay_s)
         storage.put(job_id, name, data)
         out[name] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
     return out

@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import signal
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from autoragdoll.service.problems import problem_type
 
 MESH = sample_bytes("humanoid", segments=8)
 JOBS = 4
-ARTIFACT_DELAY_S = 1.0
+PUBLISH_DELAY_S = 1.0
 ARTIFACTS = ["diagnostics.json", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
              "timings.json"]
 
@@ -113,22 +112,32 @@ def test_api_and_two_workers_share_only_redis_and_the_bucket(
 
 def test_worker_killed_while_uploading_leaves_no_partial_object(
         make_stack: Any, s3_endpoint: str) -> None:
+    """Killed while an artifact sits under its temporary key (uploaded, not yet published):
+    nothing partial is visible, and the retry publishes exactly one set."""
     store = s3_kwargs(s3_endpoint)
-    stack = make_stack(test_artifact_delay_s=ARTIFACT_DELAY_S, max_attempts=3, **store)
+    stack = make_stack(test_publish_delay_s=PUBLISH_DELAY_S, max_attempts=3, **store)
     job_id = submit(stack.http, MESH).json()["id"]
     direct = direct_artifacts(MESH, "obj")
 
-    def published() -> list[str]:
-        return [k.split("/", 1)[1] for k in keys(s3_endpoint, store["artifact_store"])
-                if k.startswith(job_id) and k.split("/", 1)[1] in ARTIFACTS]
+    def job_keys() -> tuple[list[str], list[str]]:
+        names = [k.split("/", 1)[1] for k in keys(s3_endpoint, store["artifact_store"])
+                 if k.startswith(job_id + "/")]
+        return ([n for n in names if n in ARTIFACTS],
+                [n for n in names if n.startswith(".tmp-")])
 
-    first = wait_for(lambda: published() and record(stack, job_id), 120, interval=0.05,
-                     what="the first artifact published")
-    time.sleep(ARTIFACT_DELAY_S / 2)  # inside the upload of the next one
+    def mid_upload() -> tuple[list[str], list[str]] | None:
+        published, temps = job_keys()
+        return (published, temps) if published and temps else None
+
+    wait_for(mid_upload, 120, interval=0.05, what="an artifact under its temporary key")
+    first = record(stack, job_id)
     os.kill(pool_pid(first), signal.SIGKILL)
-    seen = published()
-    assert 0 < len(seen) < len(ARTIFACTS), seen
-    for name in seen:  # what is visible is whole
+    published, temps = job_keys()
+    assert temps and 0 < len(published) < len(ARTIFACTS), (published, temps)
+    for temp in temps:  # the artifact being uploaded is not visible under its name
+        assert temp.split("-", 2)[2] not in published, temp
+    assert stack.storage.names(job_id) == sorted(["input.obj", *published])
+    for name in published:  # what is visible is whole
         if name != "timings.json":
             assert stack.storage.get(job_id, name) == direct[name], name
     assert stack.http.get(f"/v1/jobs/{job_id}/artifacts/ragdoll.json").status_code == 409
