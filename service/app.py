@@ -6,12 +6,15 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 
+from autoragdoll.service import audit
 from autoragdoll.service.api import errors
+from autoragdoll.service.api.auth import AccessMiddleware, refuse_unprotected_start
 from autoragdoll.service.api.limits import BodyLimitMiddleware
 from autoragdoll.service.api.routes import artifacts, health, jobs
 from autoragdoll.service.jobstore import open_store
@@ -19,10 +22,12 @@ from autoragdoll.service.queue import JobQueue
 from autoragdoll.service.retention import sweep, sweep_orphans
 from autoragdoll.service.settings import Settings
 from autoragdoll.service.storage import open_storage
+from autoragdoll.service.tenants import open_access_store
 
 log = logging.getLogger(__name__)
 API_VERSION = "1.0.0"
-EXPOSED_HEADERS = ["Location", "Retry-After", "ETag", "Content-Range", "Content-Disposition"]
+EXPOSED_HEADERS = ["Location", "Retry-After", "ETag", "Content-Range", "Content-Disposition",
+                   "Idempotent-Replayed", "WWW-Authenticate"]
 
 
 async def _sweep_forever(app: FastAPI) -> None:
@@ -50,7 +55,9 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """The API wired to the store, storage and queue that ``settings`` select."""
+    """The API wired to the store, storage and queue that ``settings`` select.
+
+    Raises SystemExit when ``settings.host`` is not loopback and no API key exists."""
     cfg = settings or Settings()
     app = FastAPI(
         title="autoragdoll", version=API_VERSION, lifespan=_lifespan,
@@ -59,10 +66,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = cfg
     app.state.store = open_store(cfg)
+    app.state.access = open_access_store(cfg, app.state.store)
+    refuse_unprotected_start(cfg, app.state.access)
     app.state.storage = open_storage(cfg)
     app.state.queue = JobQueue(cfg)
+    audit.ensure_visible()
     errors.install(app)
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=cfg.max_body_bytes)
+    # Outermost last: CORS, then the caller's key and limits, then the body size and deadline.
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=cfg.max_body_bytes,
+                       deadline_s=cfg.upload_deadline_s)
+    app.add_middleware(AccessMiddleware, settings=cfg, access=app.state.access,
+                       store=app.state.store)
     if cfg.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=cfg.cors_origins, allow_methods=["GET", "POST", "DELETE"],
@@ -71,7 +85,38 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(artifacts.router)
     app.include_router(health.router)
+    install_openapi(app)
     return app
+
+
+# Answers any /v1/ operation can give before (or besides) its own: no or a bad key, the key's
+# rate, a body over the size limit or past the upload deadline, and an unexpected error.
+COMMON_V1_PROBLEMS = (401, 408, 413, 429, 500, 503)
+BEARER_SCHEME = {"type": "http", "scheme": "bearer",
+                 "description": "An API key from `autoragdoll keys create` (not needed in open "
+                                "mode: loopback bind and no key exists)."}
+
+
+def install_openapi(app: FastAPI) -> None:
+    """Extend the generated document with the Bearer scheme and the common answers."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        spec = generate()
+        spec.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = BEARER_SCHEME
+        for path, operations in spec["paths"].items():
+            for op in operations.values():
+                codes = COMMON_V1_PROBLEMS if path.startswith("/v1/") else (500,)
+                for status, answer in errors.problem_responses(*codes).items():
+                    op.setdefault("responses", {}).setdefault(str(status), answer)
+                if path.startswith("/v1/"):
+                    op["security"] = [{"bearer": []}, {}]
+        app.openapi_schema = spec
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def app_factory() -> FastAPI:

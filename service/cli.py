@@ -52,11 +52,12 @@ def _parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_rig)
     if importlib.util.find_spec("autoragdoll.service.serve") is None:
         return p
-    from autoragdoll.service import serve
+    from autoragdoll.service import keys_cli, serve
 
     serve.add_serve_parser(sub)
     serve.add_worker_parser(sub)
     serve.add_submit_parser(sub)
+    keys_cli.add_keys_parser(sub)
     return p
 
 

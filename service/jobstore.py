@@ -9,6 +9,7 @@ newest first with the last id as the cursor. Imports neither FastAPI nor Celery.
 from __future__ import annotations
 
 import builtins
+import contextlib
 import dataclasses
 import json
 import os
@@ -33,7 +34,7 @@ STATUSES: tuple[str, ...] = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED)
 FINAL: frozenset[str] = frozenset({SUCCEEDED, FAILED, CANCELED})
 UNFINISHED: frozenset[str] = frozenset({QUEUED, RUNNING})
 # Hash fields kept as plain strings (compared inside the Lua script); the rest are JSON.
-_RAW_FIELDS = frozenset({"id", "status", "token"})
+_RAW_FIELDS = frozenset({"id", "status", "token", "tenant"})
 SQLITE_BUSY_TIMEOUT_S = 30.0
 SQLITE_MAX_PARAMS = 500  # ids per IN (...) query, well under SQLite's variable limit
 # Redis outages shorter than roughly this many retries (backoff capped at 0.5 s, ~15 s) are
@@ -61,6 +62,9 @@ class JobRecord:
 
     artifacts : name -> {"size": int, "sha256": str}, set when the job succeeds
     error : the failure record of :func:`autoragdoll.service.problems.error_record`
+    tenant, key_id, client : who submitted it (tenant name, API key id, client address)
+    webhooks : delivery attempts, each {"url", "event", "attempt", "at", "status_code",
+        "error", "delivered"}
     """
 
     id: str
@@ -82,6 +86,11 @@ class JobRecord:
     error: dict[str, Any] | None = None
     timings: dict[str, Any] | None = None
     artifacts: dict[str, dict[str, Any]] | None = field(default=None)
+    tenant: str = ""
+    key_id: str = ""
+    client: str = ""
+    callback_url: str | None = None
+    webhooks: list[dict[str, Any]] | None = None
 
     def to_fields(self) -> dict[str, str]:
         """Flat string mapping for a Redis hash (JSON values except id/status/token)."""
@@ -120,8 +129,13 @@ class JobStore(Protocol):
         token matches when given); ``new_attempt`` also adds one to ``attempts``. Returns
         the new record, or None when the condition failed or the id is unknown."""
 
-    def list(self, *, status: str | None, cursor: str | None, limit: int) -> builtins.list[JobRecord]:
-        """Up to ``limit`` records, newest first, with ids below ``cursor``."""
+    def list(self, *, status: str | None, cursor: str | None, limit: int,
+             tenant: str | None = None) -> builtins.list[JobRecord]:
+        """Up to ``limit`` records, newest first, with ids below ``cursor`` (of ``tenant``
+        only, when given)."""
+
+    def count(self, statuses: Collection[str], tenant: str | None = None) -> int:
+        """How many records have one of ``statuses`` (of ``tenant`` only, when given)."""
 
     def delete(self, job_id: str) -> None:
         """Remove the record and its index entries (no error when absent)."""
@@ -148,8 +162,11 @@ local changes = cjson.decode(ARGV[5])
 for k, v in pairs(changes) do redis.call('HSET', KEYS[1], k, v) end
 local new = redis.call('HGET', KEYS[1], 'status')
 if new ~= cur then
+  local t = ARGV[1] .. 't:' .. (redis.call('HGET', KEYS[1], 'tenant') or '') .. ':'
   redis.call('ZREM', ARGV[1] .. cur, ARGV[6])
   redis.call('ZADD', ARGV[1] .. new, 0, ARGV[6])
+  redis.call('ZREM', t .. cur, ARGV[6])
+  redis.call('ZADD', t .. new, 0, ARGV[6])
 end
 if changes['expires_at'] and changes['expires_at'] ~= 'null' then
   redis.call('ZADD', ARGV[1] .. 'expiry', tonumber(changes['expires_at']), ARGV[6])
@@ -159,8 +176,9 @@ return redis.call('HGETALL', KEYS[1])
 
 
 class RedisJobStore:
-    """Job records in Redis: ``P:job:ID`` hashes, ``P:idx:all|<status>`` lex-ordered sets and
-    ``P:idx:expiry`` scored by expiry time."""
+    """Job records in Redis: ``P:job:ID`` hashes, ``P:idx:all|<status>`` lex-ordered sets,
+    the same per tenant as ``P:idx:t:<tenant>:all|<status>``, and ``P:idx:expiry`` scored
+    by expiry time."""
 
     def __init__(self, client: redis.Redis, prefix: str, probe: redis.Redis | None = None) -> None:
         self._r = client
@@ -179,8 +197,16 @@ class RedisJobStore:
         probe = redis.Redis.from_url(url, socket_timeout=2, socket_connect_timeout=1)
         return cls(client, prefix, probe)
 
+    @property
+    def client(self) -> redis.Redis:
+        """The Redis client (shared with the access store)."""
+        return self._r
+
     def _key(self, job_id: str) -> str:
         return f"{self._p}:job:{job_id}"
+
+    def _tidx(self, tenant: str) -> str:
+        return f"{self._p}:idx:t:{tenant}:"
 
     @property
     def _idx(self) -> str:
@@ -189,8 +215,9 @@ class RedisJobStore:
     def create(self, job: JobRecord) -> None:
         pipe = self._r.pipeline(transaction=True)
         pipe.hset(self._key(job.id), mapping=job.to_fields())
-        pipe.zadd(self._idx + "all", {job.id: 0})
-        pipe.zadd(self._idx + job.status, {job.id: 0})
+        for idx in (self._idx, self._tidx(job.tenant)):
+            pipe.zadd(idx + "all", {job.id: 0})
+            pipe.zadd(idx + job.status, {job.id: 0})
         pipe.execute()
 
     def get(self, job_id: str) -> JobRecord | None:
@@ -208,8 +235,9 @@ class RedisJobStore:
             return None
         return JobRecord.from_fields(dict(zip(flat[::2], flat[1::2], strict=True)))
 
-    def list(self, *, status: str | None, cursor: str | None, limit: int) -> builtins.list[JobRecord]:
-        key = self._idx + (status or "all")
+    def list(self, *, status: str | None, cursor: str | None, limit: int,
+             tenant: str | None = None) -> builtins.list[JobRecord]:
+        key = (self._idx if tenant is None else self._tidx(tenant)) + (status or "all")
         top = f"({cursor}" if cursor else "+"
         out: builtins.list[JobRecord] = []
         while len(out) < limit:
@@ -227,11 +255,21 @@ class RedisJobStore:
             top = f"({ids[-1]}"
         return out
 
+    def count(self, statuses: Collection[str], tenant: str | None = None) -> int:
+        idx = self._idx if tenant is None else self._tidx(tenant)
+        pipe = self._r.pipeline(transaction=False)
+        for status in statuses:
+            pipe.zcard(idx + status)
+        return int(sum(pipe.execute()))
+
     def delete(self, job_id: str) -> None:
+        tenant = self._r.hget(self._key(job_id), "tenant") or ""
         pipe = self._r.pipeline(transaction=True)
         pipe.delete(self._key(job_id))
         for name in ("all", "expiry", *STATUSES):
             pipe.zrem(self._idx + name, job_id)
+        for name in ("all", *STATUSES):
+            pipe.zrem(self._tidx(tenant) + name, job_id)
         pipe.execute()
 
     def expired(self, now: float, limit: int) -> builtins.list[str]:
@@ -260,6 +298,9 @@ CREATE TABLE IF NOT EXISTS jobs (
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, id);
 CREATE INDEX IF NOT EXISTS jobs_expiry ON jobs (expires_at);
 """
+# Added after the first release: the tenant column (and its index) on an older file.
+_SQLITE_TENANT_COLUMN = "ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAULT ''"
+_SQLITE_TENANT_INDEX = "CREATE INDEX IF NOT EXISTS jobs_tenant ON jobs (tenant, status, id)"
 
 
 class SqliteJobStore:
@@ -269,7 +310,18 @@ class SqliteJobStore:
         self._path = Path(path)
         self._path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
-        self._con().executescript(_SQLITE_SCHEMA)
+        con = self._con()
+        con.executescript(_SQLITE_SCHEMA)
+        columns = {row[1] for row in con.execute("PRAGMA table_info(jobs)")}
+        if "tenant" not in columns:
+            with contextlib.suppress(sqlite3.OperationalError):  # another process added it
+                con.execute(_SQLITE_TENANT_COLUMN)
+        con.execute(_SQLITE_TENANT_INDEX)
+
+    @property
+    def path(self) -> Path:
+        """The SQLite file (shared with the access store)."""
+        return self._path
 
     def _con(self) -> sqlite3.Connection:
         """One connection per process and thread (never shared across a fork)."""
@@ -296,8 +348,10 @@ class SqliteJobStore:
     def create(self, job: JobRecord) -> None:
         with self._tx() as con:
             con.execute(
-                "INSERT INTO jobs (id, status, token, expires_at, record) VALUES (?, ?, ?, ?, ?)",
-                (job.id, job.status, job.token, job.expires_at, json.dumps(job.to_fields())),
+                "INSERT INTO jobs (id, status, token, expires_at, tenant, record) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (job.id, job.status, job.token, job.expires_at, job.tenant,
+                 json.dumps(job.to_fields())),
             )
 
     def get(self, job_id: str) -> JobRecord | None:
@@ -325,13 +379,25 @@ class SqliteJobStore:
             )
         return job
 
-    def list(self, *, status: str | None, cursor: str | None, limit: int) -> builtins.list[JobRecord]:
+    def list(self, *, status: str | None, cursor: str | None, limit: int,
+             tenant: str | None = None) -> builtins.list[JobRecord]:
         sql, args = "SELECT record FROM jobs WHERE id < ?", [cursor or "g"]
         if status:
             sql += " AND status = ?"
             args.append(status)
+        if tenant is not None:
+            sql += " AND tenant = ?"
+            args.append(tenant)
         rows = self._con().execute(sql + " ORDER BY id DESC LIMIT ?", (*args, limit)).fetchall()
         return [JobRecord.from_fields(json.loads(r[0])) for r in rows]
+
+    def count(self, statuses: Collection[str], tenant: str | None = None) -> int:
+        wanted = list(statuses)
+        sql = f"SELECT COUNT(*) FROM jobs WHERE status IN ({','.join('?' * len(wanted))})"
+        if tenant is not None:
+            sql += " AND tenant = ?"
+            wanted.append(tenant)
+        return int(self._con().execute(sql, wanted).fetchone()[0])
 
     def delete(self, job_id: str) -> None:
         with self._tx() as con:

@@ -30,7 +30,23 @@ SERVICE_ERRORS: dict[str, tuple[str, int]] = {
     "job-not-succeeded": ("Job has no artifacts", 409),
     "not-ready": ("Service not ready", 503),
     "http-error": ("HTTP error", 400),
+    "unauthorized": ("Missing or invalid API key", 401),
+    "upload-timeout": ("Request body not received in time", 408),
+    "rate-limited": ("Too many requests", 429),
+    "too-many-active-jobs": ("Too many unfinished jobs", 429),
+    "queue-full": ("Job queue is full", 503),
+    "idempotency-key-mismatch": ("Idempotency-Key reused with a different request", 422),
+    "idempotency-key-in-use": ("A request with this Idempotency-Key is in progress", 409),
+    "invalid-callback-url": ("Invalid callback URL", 422),
 }
+# What reflected client input (ids, cursors) is cut to in a problem's detail.
+MAX_REFLECTED_CHARS = 80
+
+
+def reflect(value: str) -> str:
+    """``value`` as it may be echoed in a detail: repr, cut to MAX_REFLECTED_CHARS."""
+    text = repr(value)
+    return text if len(text) <= MAX_REFLECTED_CHARS else text[:MAX_REFLECTED_CHARS] + "…"
 
 
 def problem_type(code: str) -> str:
@@ -48,17 +64,23 @@ def problem(code: str, detail: str, *, status: int | None = None, title: str | N
     }
 
 
-def error_record(exc: BaseException) -> dict[str, Any]:
+# Stage of a failure that no pipeline stage owns (the service around the pipeline).
+SERVICE_STAGE = "service"
+
+
+def error_record(exc: BaseException, *, stage: str | None = None) -> dict[str, Any]:
     """Problem document of any exception: pipeline errors keep their code, title, status and
-    stage; anything else is an internal error naming the exception class."""
+    stage; anything else is an internal error naming the exception class. ``stage`` names
+    where the job was when a non-pipeline error (or a pipeline error with no stage) struck."""
     if isinstance(exc, PipelineError):
+        where = exc.stage if exc.stage != "unknown" else (stage or SERVICE_STAGE)
         return {
             "type": problem_type(exc.code), "title": exc.title, "status": exc.status,
-            "detail": exc.detail, "code": exc.code, "stage": exc.stage,
+            "detail": exc.detail, "code": exc.code, "stage": where,
         }
-    return service_error("internal-error", f"{type(exc).__name__}: {exc}")
+    return service_error("internal-error", f"{type(exc).__name__}: {exc}", stage=stage)
 
 
 def service_error(code: str, detail: str, *, stage: str | None = None) -> dict[str, Any]:
     """Failure record of a non-pipeline error, in the same shape as :func:`error_record`."""
-    return {**problem(code, detail), "code": code, "stage": stage or "unknown"}
+    return {**problem(code, detail), "code": code, "stage": stage or SERVICE_STAGE}

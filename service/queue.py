@@ -13,6 +13,7 @@ from kombu.transport import sqlalchemy as kombu_sqla
 from autoragdoll.service.settings import Settings
 
 TASK_RUN_JOB = "autoragdoll.run_job"
+TASK_DELIVER_WEBHOOK = "autoragdoll.deliver_webhook"
 # Embedded (SQLite) broker poll period; the Redis transport blocks instead of polling.
 SQLITE_POLL_INTERVAL_S = 0.05
 PUBLISH_RETRIES = 3
@@ -59,7 +60,8 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         "worker_enable_remote_control": not settings.embedded,
         "worker_send_task_events": False,
         "task_default_queue": settings.queue,
-        "task_routes": {TASK_RUN_JOB: {"queue": settings.queue}},
+        "task_routes": {TASK_RUN_JOB: {"queue": settings.queue},
+                        TASK_DELIVER_WEBHOOK: {"queue": settings.queue}},
         "task_publish_retry": True,
         "task_publish_retry_policy": {"max_retries": PUBLISH_RETRIES, "interval_start": 0.1,
                                       "interval_step": 0.5, "interval_max": 2.0},
@@ -83,6 +85,10 @@ class JobQueue:
     def enqueue(self, job_id: str) -> None:
         """Publish one run of ``job_id`` (raises when the broker is unreachable)."""
         self._app.send_task(TASK_RUN_JOB, args=[job_id], queue=self._settings.queue)
+
+    def enqueue_webhook(self, job_id: str) -> None:
+        """Publish the delivery of the job's final-state webhook."""
+        self._app.send_task(TASK_DELIVER_WEBHOOK, args=[job_id], queue=self._settings.queue)
 
     def ping(self) -> None:
         """Raise when the broker cannot be reached."""

@@ -184,6 +184,14 @@ def _queued_job_ids(settings: Settings) -> set[str]:
     return ids
 
 
+def _refuse_unprotected(settings: Settings) -> None:
+    """Exit with the reason before starting anything when a non-loopback bind has no key."""
+    from autoragdoll.service.api.auth import refuse_unprotected_start
+    from autoragdoll.service.tenants import open_access_store
+
+    refuse_unprotected_start(settings, open_access_store(settings))
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     """Start the worker (unless --no-worker) and serve the API until interrupted."""
     import uvicorn
@@ -191,6 +199,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from autoragdoll.service.app import create_app
 
     settings = _apply_overrides(args)
+    _refuse_unprotected(settings)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     mode = f"embedded (SQLite in {settings.data_dir})" if settings.embedded else "Redis"
     log.info("autoragdoll serve: %s mode on http://%s:%d", mode, settings.host, settings.port)

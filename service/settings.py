@@ -67,6 +67,39 @@ class Settings(BaseSettings):
     )
     host: str = Field("127.0.0.1", description="Bind address of `autoragdoll serve`.")
     port: int = Field(8000, ge=0, le=65535, description="Port of `autoragdoll serve`.")
+    require_keys: bool = Field(
+        False, description="Demand an API key even on loopback with no keys (no open mode).",
+    )
+    rate_limit_per_s: float = Field(
+        20.0, gt=0, description="Requests per second one API key (or open-mode client) may make.",
+    )
+    rate_limit_burst: int = Field(
+        60, ge=1, description="Requests one key may make at once before the rate applies.",
+    )
+    max_active_jobs_per_tenant: int = Field(
+        100, ge=1, description="Queued plus running jobs one tenant may have (429 beyond).",
+    )
+    max_queue_depth: int = Field(
+        1000, ge=1, description="Queued jobs of all tenants before submissions get 503.",
+    )
+    limit_retry_after_s: int = Field(
+        5, ge=1, description="Retry-After sent with a 429 or 503 for a full queue.",
+    )
+    upload_deadline_s: float = Field(
+        120.0, gt=0, description="Seconds a client has to send a whole request body (408 after).",
+    )
+    webhook_max_attempts: int = Field(
+        6, ge=1, description="Delivery attempts of one webhook event before it is given up.",
+    )
+    webhook_backoff_s: float = Field(
+        5.0, gt=0, description="Delay before the first webhook retry; doubles per attempt.",
+    )
+    webhook_timeout_s: float = Field(
+        10.0, gt=0, description="Seconds a webhook receiver has to answer one delivery.",
+    )
+    webhook_allow_private: bool = Field(
+        False, description="Allow webhooks to private, loopback and link-local addresses.",
+    )
     test_stage_delay_s: float = Field(
         0.0, ge=0,
         description="TEST ONLY: seconds the worker sleeps before each stage (kill/cancel tests).",

@@ -11,6 +11,7 @@ cannot be reached raises :class:`StorageUnavailable` (an OSError) everywhere.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile

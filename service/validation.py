@@ -61,6 +61,8 @@ def parse_options(raw: str | None) -> PipelineOptions:
         value = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise InvalidUpload("invalid-request", f"options is not valid JSON: {exc}") from exc
+    if value is None:  # "null": the defaults, as when the field is omitted
+        return PipelineOptions()
     if not isinstance(value, dict):
         raise InvalidUpload("invalid-request",
                             f"options must be a JSON object, got {type(value).__name__}")

@@ -19,6 +19,7 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from autoragdoll.pipeline.errors import Canceled
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.service import audit
 from autoragdoll.service.jobstore import (
     CANCELED,
     FAILED,
@@ -35,6 +36,8 @@ from autoragdoll.service.settings import Settings
 from autoragdoll.service.storage import Storage, StorageUnavailable, input_name
 
 TOKEN_BYTES = 8
+# Failure stages outside the pipeline: taking the job, reading its input.
+CLAIM_STAGE, LOAD_STAGE = "claim", "load-input"
 
 
 class Superseded(Exception):
@@ -57,7 +60,7 @@ def run_job(job_id: str, *, store: JobStore, storage: Storage, settings: Setting
         detail = (f"the worker died during each of {job.attempts} attempts "
                   "(crash or hard time limit); giving up")
         _finish(store, job_id, None, settings, status=FAILED,
-                error=service_error("worker-lost", detail, stage=job.stage))
+                error=service_error("worker-lost", detail, stage=job.stage or CLAIM_STAGE))
         return "gave-up"
     token = secrets.token_hex(TOKEN_BYTES)
     claimed = store.update(
@@ -67,6 +70,7 @@ def run_job(job_id: str, *, store: JobStore, storage: Storage, settings: Setting
     )
     if claimed is None:
         return "not-claimed"
+    audit.job_changed(claimed, before=job.status, actor="worker")
     try:
         return _execute(claimed, token, store=store, storage=storage, settings=settings)
     except StorageUnavailable:
@@ -100,10 +104,12 @@ def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
     except SoftTimeLimitExceeded:
         cur = store.get(job.id)
         _finish(store, job.id, token, settings, status=FAILED,
-                error=time_limit_error(settings, stage=cur.stage if cur else None))
+                error=time_limit_error(settings, stage=(cur.stage if cur else None) or LOAD_STAGE))
         return "time-limit"
     except Exception as exc:  # every failure becomes the job's typed error record
-        _finish(store, job.id, token, settings, status=FAILED, error=error_record(exc))
+        cur = store.get(job.id)
+        where = (cur.stage if cur else None) or LOAD_STAGE
+        _finish(store, job.id, token, settings, status=FAILED, error=error_record(exc, stage=where))
         return "failed"
     artifacts = _store_artifacts(job.id, result.artifacts, storage)
     done = _finish(store, job.id, token, settings, status=SUCCEEDED, artifacts=artifacts,
@@ -127,7 +133,9 @@ def fail_unfinished(job_id: str, exc: BaseException, *, store: JobStore,
     if job is None or job.status != RUNNING:
         return "left-alone"
     timed_out = isinstance(exc, (TimeLimitExceeded, SoftTimeLimitExceeded))
-    error = time_limit_error(settings, stage=job.stage) if timed_out else error_record(exc)
+    where = job.stage or LOAD_STAGE
+    error = (time_limit_error(settings, stage=where) if timed_out
+             else error_record(exc, stage=where))
     done = _finish(store, job_id, job.token, settings, status=FAILED, error=error)
     return ("time-limit" if timed_out else "failed") if done else "left-alone"
 
@@ -167,4 +175,8 @@ def _finish(store: JobStore, job_id: str, token: str | None, settings: Settings,
     final = {"status": status, "finished_at": now, "expires_at": now + settings.retention_s,
              **changes}
     expect = {RUNNING} if token else UNFINISHED
-    return store.update(job_id, expect=expect, token=token, changes=final) is not None
+    before = store.get(job_id) if token is None else None
+    done = store.update(job_id, expect=expect, token=token, changes=final)
+    if done is not None:
+        audit.job_changed(done, before=before.status if before else RUNNING, actor="worker")
+    return done is not None

@@ -44,6 +44,18 @@ class JobError(BaseModel):
     stage: str
 
 
+class WebhookDelivery(BaseModel):
+    """One attempt to announce the job's final state to a webhook receiver."""
+
+    url: str
+    event: str = Field(description="job.succeeded, job.failed or job.canceled.")
+    attempt: int = Field(description="1 for the first try of this event.")
+    at: datetime
+    status_code: int | None = Field(description="The receiver's HTTP status, if it answered.")
+    error: str | None = Field(description="Why the attempt failed; null when delivered.")
+    delivered: bool
+
+
 class ArtifactLink(BaseModel):
     name: str
     href: str
@@ -72,6 +84,10 @@ class JobPublic(BaseModel):
     error: JobError | None
     artifacts: list[ArtifactLink]
     links: dict[str, str]
+    tenant: str = Field(description="The tenant that submitted the job (\"\" in open mode).")
+    callback_url: str | None = Field(description="Webhook URL of this job, if it has one.")
+    webhook_deliveries: list[WebhookDelivery] = Field(
+        description="Attempts to announce the final state, oldest first.")
 
 
 class JobList(BaseModel):
@@ -115,4 +131,7 @@ def job_public(job: JobRecord) -> JobPublic:
         attempts=job.attempts, timings=job.timings,
         error=JobError(**job.error) if job.error else None,
         artifacts=artifacts, links={"self": job_path(job.id)},
+        tenant=job.tenant, callback_url=job.callback_url,
+        webhook_deliveries=[WebhookDelivery(**{**d, "at": _time(d["at"])})
+                            for d in job.webhooks or []],
     )
