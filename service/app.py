@@ -97,6 +97,11 @@ BEARER_SCHEME = {"type": "http", "scheme": "bearer",
                                 "mode: loopback bind and no key exists)."}
 
 
+# A whole valid submission (a tetrahedron), so clients and fuzzers see one that is accepted.
+SUBMIT_EXAMPLE = {"file": "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+                  "options": '{"shape": "capsule"}'}
+
+
 def install_openapi(app: FastAPI) -> None:
     """Extend the generated document with the Bearer scheme and the common answers."""
     generate = app.openapi
@@ -106,6 +111,8 @@ def install_openapi(app: FastAPI) -> None:
             return app.openapi_schema
         spec = generate()
         spec.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = BEARER_SCHEME
+        submit = spec["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
+        submit["multipart/form-data"]["example"] = SUBMIT_EXAMPLE
         for path, operations in spec["paths"].items():
             for op in operations.values():
                 codes = COMMON_V1_PROBLEMS if path.startswith("/v1/") else (500,)

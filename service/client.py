@@ -2,7 +2,10 @@
 
 Safe to rerun: ``OUT/manifest.json`` remembers each file's content hash, job id and the
 hashes of the downloaded artifacts, so finished files are skipped and unfinished jobs are
-polled instead of resubmitted.
+polled instead of resubmitted. Each submission also carries an ``Idempotency-Key`` derived
+from the file's path, content and options, so a rerun after a crash that lost the manifest
+gets the job it already created instead of a second one. Answers 429 and 503 are retried
+after their Retry-After.
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ from autoragdoll.service.atomic import write_atomic
 MANIFEST_NAME = "manifest.json"
 DEFAULT_POLL_S = 0.5
 REQUEST_TIMEOUT_S = 120.0
+# Submissions refused for a full queue or a rate limit are retried this many times.
+MAX_BUSY_RETRIES = 100
+MAX_RETRY_AFTER_S = 60.0
 FINAL = ("succeeded", "failed", "canceled")
 BAR_WIDTH = 24
 
@@ -100,8 +106,10 @@ class BulkClient:
     """Submits, polls and downloads, one file per worker thread."""
 
     def __init__(self, server: str, out: Path, *, wait: bool, options: dict[str, Any] | None,
-                 poll_s: float = DEFAULT_POLL_S) -> None:
-        self.http = httpx.Client(base_url=server.rstrip("/"), timeout=REQUEST_TIMEOUT_S)
+                 poll_s: float = DEFAULT_POLL_S, api_key: str | None = None) -> None:
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.http = httpx.Client(base_url=server.rstrip("/"), timeout=REQUEST_TIMEOUT_S,
+                                 headers=headers)
         self.out, self.wait, self.options, self.poll_s = out, wait, options, poll_s
         self.manifest = Manifest(out)
 
@@ -123,7 +131,7 @@ class BulkClient:
             return Outcome(path, "skipped", entry.get("job", ""), "already downloaded")
         job = self._known_job(entry, sha)
         if job is None:
-            job, failure = self._submit(path, data)
+            job, failure = self._submit(path, data, idempotency_key(key, sha, self.options))
             if failure is not None:
                 return failure
         self.manifest.put(key, {"sha256": sha, "job": job["id"], "status": job["status"]})
@@ -155,10 +163,15 @@ class BulkClient:
         r = self.http.get(f"/v1/jobs/{entry['job']}")
         return r.json() if r.status_code == 200 else None
 
-    def _submit(self, path: Path, data: bytes) -> tuple[dict[str, Any], Outcome | None]:
+    def _submit(self, path: Path, data: bytes, key: str) -> tuple[dict[str, Any], Outcome | None]:
         form = {"options": json.dumps(self.options)} if self.options else {}
-        r = self.http.post("/v1/jobs", files={"file": (path.name, data)}, data=form)
-        if r.status_code != 202:
+        for _ in range(MAX_BUSY_RETRIES):
+            r = self.http.post("/v1/jobs", files={"file": (path.name, data)}, data=form,
+                               headers={"Idempotency-Key": key})
+            if r.status_code not in (409, 429, 503) or "retry-after" not in r.headers:
+                break
+            time.sleep(min(MAX_RETRY_AFTER_S, float(r.headers["retry-after"])))
+        if r.status_code not in (200, 202):
             try:
                 body = r.json()
                 detail = f"{r.status_code} {body.get('type', '')}: {body.get('detail', '')}"
@@ -193,12 +206,20 @@ class BulkClient:
         return hashes
 
 
+def idempotency_key(path_key: str, sha: str, options: dict[str, Any] | None) -> str:
+    """The Idempotency-Key of one file's submission: the same for the same file, content
+    and options on every run."""
+    seed = json.dumps([path_key, sha, options], sort_keys=True).encode()
+    return "autoragdoll-submit-" + _sha256(seed)[:40]
+
+
 def run_bulk(files: list[Path], *, server: str, out: Path, concurrency: int = 4,
              wait: bool = False, options: dict[str, Any] | None = None,
-             poll_s: float = DEFAULT_POLL_S, stream: TextIO = sys.stderr) -> list[Outcome]:
+             poll_s: float = DEFAULT_POLL_S, stream: TextIO = sys.stderr,
+             api_key: str | None = None) -> list[Outcome]:
     """Process every file with ``concurrency`` threads; outcomes in input order."""
     out.mkdir(parents=True, exist_ok=True)
-    client = BulkClient(server, out, wait=wait, options=options, poll_s=poll_s)
+    client = BulkClient(server, out, wait=wait, options=options, poll_s=poll_s, api_key=api_key)
     progress = Progress(len(files), stream)
     targets = output_dirs(files, out)
 

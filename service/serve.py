@@ -76,6 +76,8 @@ def add_submit_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--concurrency", type=int, default=4, help="parallel submissions")
     p.add_argument("--wait", action="store_true", help="wait for the jobs and download artifacts")
     p.add_argument("--options", help="PipelineOptions as a JSON object, for every file")
+    p.add_argument("--api-key", default=os.environ.get("AUTORAGDOLL_API_KEY"),
+                   help="API key (default: the AUTORAGDOLL_API_KEY environment variable)")
     p.set_defaults(func=cmd_submit)
     return p
 
@@ -86,7 +88,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
     options = json.loads(args.options) if args.options else None
     outcomes = run_bulk(list(args.files), server=args.server, out=args.out,
-                        concurrency=args.concurrency, wait=args.wait, options=options)
+                        concurrency=args.concurrency, wait=args.wait, options=options,
+                        api_key=args.api_key)
     summary_table(outcomes)
     return 0 if all(o.ok for o in outcomes) else 1
 

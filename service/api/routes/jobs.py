@@ -43,6 +43,7 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 log = logging.getLogger(__name__)
 MAX_PAGE = 1000
 CURSOR_PATTERN = "^([0-9a-f]{32})?$"
+CALLBACK_PATTERN = r"^(https?://[^\s/?#@]+([/?#]\S*)?)?$"
 OPTIONS_DESCRIPTION = ("JSON object of PipelineOptions (see the ragdoll schema); omitted, empty "
                        "or null = defaults.")
 CALLBACK_DESCRIPTION = ("Webhook URL called (signed, Standard Webhooks) when the job succeeds, "
@@ -98,7 +99,8 @@ async def create_job(
     settings: SettingsDep, store: StoreDep, storage: StorageDep, queue: QueueDep,
     access: AccessDep, principal: PrincipalDep,
     options: Annotated[str | None, Form(description=OPTIONS_DESCRIPTION)] = None,
-    callback_url: Annotated[str | None, Form(description=CALLBACK_DESCRIPTION)] = None,
+    callback_url: Annotated[str | None, Form(description=CALLBACK_DESCRIPTION,
+                                             pattern=CALLBACK_PATTERN)] = None,
     idempotency_key: Annotated[str | None, Header(description=IDEMPOTENCY_DESCRIPTION)] = None,
 ) -> Response:
     filename = check_filename(file.filename)
