@@ -182,10 +182,12 @@ def delete_prefix(url: str, prefix: str) -> None:
 
 
 def settings_kwargs(data_dir: Path, redis_url: str | None, **overrides: Any) -> dict[str, Any]:
-    """Settings fields of one test deployment (unique key prefix and queue name)."""
+    """Settings fields of one test deployment (unique key prefix and queue name; request
+    rate limits far above what polling tests send, unless a test sets its own)."""
     tag = "ardt" + secrets.token_hex(4)
     return {"data_dir": data_dir, "redis_url": redis_url, "key_prefix": tag, "queue": tag,
-            "sweep_interval_s": 3600.0, **overrides}
+            "sweep_interval_s": 3600.0, "rate_limit_per_s": 10_000.0, "rate_limit_burst": 10_000,
+            **overrides}
 
 
 def env_of(kwargs: dict[str, Any]) -> dict[str, str]:
