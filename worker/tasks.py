@@ -37,8 +37,9 @@ def _access() -> AccessStore:
     return open_access_store(settings, _store())
 
 
-# Outcomes of a delivery that itself moved the job to its final state.
-FINISHING_OUTCOMES = frozenset({"succeeded", "failed", "canceled", "time-limit", "gave-up"})
+# Outcomes of a delivery that itself moved the job to its final state. A cancel is made, and
+# announced, by the API (DELETE); the worker only stops the run.
+FINISHING_OUTCOMES = frozenset({"succeeded", "failed", "time-limit", "gave-up"})
 
 
 def announce(job_id: str, outcome: str) -> None:
