@@ -107,7 +107,7 @@ class BulkClient:
 
     def __init__(self, server: str, out: Path, *, wait: bool, options: dict[str, Any] | None,
                  poll_s: float = DEFAULT_POLL_S, api_key: str | None = None) -> None:
-        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        headers: dict[str, str] = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.http = httpx.Client(base_url=server.rstrip("/"), timeout=REQUEST_TIMEOUT_S,
                                  headers=headers)
         self.out, self.wait, self.options, self.poll_s = out, wait, options, poll_s

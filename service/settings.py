@@ -86,7 +86,7 @@ class Settings(BaseSettings):
         5, ge=1, description="Retry-After sent with a 429 or 503 for a full queue.",
     )
     upload_deadline_s: float = Field(
-        120.0, gt=0, description="Seconds a client has to send a whole request body (408 after).",
+        300.0, gt=0, description="Seconds a client has to send a whole request body (408 after).",
     )
     webhook_max_attempts: int = Field(
         6, ge=1, description="Delivery attempts of one webhook event before it is given up.",

@@ -209,7 +209,7 @@ class RedisAccessStore:
         return ApiKey(**json.loads(raw)) if raw else None
 
     def keys(self) -> list[ApiKey]:
-        ids = sorted(self._r.smembers(self._p + "keys"))
+        ids = sorted(str(i) for i in self._r.smembers(self._p + "keys"))
         found = [self.get_key(i) for i in ids]
         return sorted((k for k in found if k), key=lambda k: (k.created_at, k.id))
 
