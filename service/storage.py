@@ -98,10 +98,24 @@ class LocalStorage:
         return self._dir(job_id) / check_name(name)
 
     def put(self, job_id: str, name: str, data: bytes) -> None:
-        write_atomic(self._path(job_id, name), data)
+        try:
+            write_atomic(self._path(job_id, name), data)
+        except BaseException:
+            self._drop_if_empty(job_id)
+            raise
 
     def put_file(self, job_id: str, name: str, fileobj: BinaryIO) -> int:
-        return write_stream_atomic(self._path(job_id, name), fileobj)
+        try:
+            return write_stream_atomic(self._path(job_id, name), fileobj)
+        except BaseException:
+            self._drop_if_empty(job_id)
+            raise
+
+    def _drop_if_empty(self, job_id: str) -> None:
+        """After a failed write: leave no empty job directory behind (rmdir of a directory
+        with files in it fails, and is ignored)."""
+        with contextlib.suppress(OSError):
+            self._dir(job_id).rmdir()
 
     def get(self, job_id: str, name: str) -> bytes:
         return self._path(job_id, name).read_bytes()

@@ -228,3 +228,24 @@ def test_keys_cli_create_list_revoke(tmp_path: Path, monkeypatch: pytest.MonkeyP
 def test_reflected_ids_are_truncated(api: TestClient) -> None:
     r = api.get("/v1/jobs/" + "a" * 60_000)
     assert r.status_code == 404 and len(r.json()["detail"]) < 200
+
+
+def test_failed_upload_leaves_no_job_directory(tmp_path: Path) -> None:
+    storage = open_storage(_settings(tmp_path))
+
+    class Broken:
+        def read(self, *_: Any) -> bytes:
+            raise OSError(28, "No space left on device")
+
+    job_id = "0" * 32
+    with pytest.raises(OSError):
+        storage.put_file(job_id, "input.obj", Broken())  # type: ignore[arg-type]
+    assert not (tmp_path / "data" / "jobs" / job_id).exists()
+
+
+def test_non_pipeline_failures_name_a_real_stage() -> None:
+    from autoragdoll.service.problems import SERVICE_STAGE, error_record, service_error
+
+    assert error_record(RuntimeError("boom"), stage="load-input")["stage"] == "load-input"
+    assert error_record(RuntimeError("boom"))["stage"] == SERVICE_STAGE != "unknown"
+    assert service_error("queue-unavailable", "down", stage="enqueue")["stage"] == "enqueue"
