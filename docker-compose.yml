@@ -4,6 +4,8 @@
 #   docker compose up -d                      # api, 2 workers, redis, s3
 #   docker compose up -d --scale worker=4     # any number of workers
 # Set S3_ACCESS_KEY / S3_SECRET_KEY in the environment (or .env) for real credentials.
+# The api binds 0.0.0.0, so it refuses to start until an API key exists (keys live in Redis):
+#   docker compose run --rm api autoragdoll keys create --tenant ops --admin
 # tests/service/test_compose.py checks the properties below; keep them in step.
 x-env: &env
   AUTORAGDOLL_REDIS_URL: redis://redis:6379/0
