@@ -19,6 +19,7 @@ from autoragdoll.pipeline import (
     triangulation,
 )
 from autoragdoll.pipeline.export import documents, gltf, mjcf, ragdoll_json
+from autoragdoll.pipeline.geometry import RigSurface
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import Mesh, PipelineResult
 from autoragdoll.pipeline.timing import StageTimer
@@ -39,6 +40,9 @@ STAGES: dict[str, str] = {
 }
 
 ProgressHook = Callable[[str, int, int], None]
+# Called from inside long stages with (stage, finished share of that stage in [0, 1]); it
+# may raise Canceled to stop the run at that check.
+StageProgressHook = Callable[[str, float], None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,11 +58,14 @@ def run_pipeline(
     options: PipelineOptions | None = None,
     *,
     progress: ProgressHook | None = None,
+    stage_progress: StageProgressHook | None = None,
 ) -> PipelineResult:
     """Run the whole pipeline on a mesh (or raw bytes) and return every result.
 
     ``progress(stage, index, total)`` is called before each stage; raising
     :class:`autoragdoll.pipeline.errors.Canceled` from it stops the run at that boundary.
+    ``stage_progress(stage, fraction)`` is called from within long stages (skinning) and
+    may raise it too, stopping the run within the stage.
     """
     opts = options or PipelineOptions()
     timer = StageTimer(progress, total=len(STAGES))
@@ -69,6 +76,7 @@ def run_pipeline(
             else mesh_io.load_mesh(source.data, file_type=source.file_type, options=opts),
             opts.unit_scale,
         )
+    surface = RigSurface.build(mesh)  # one ray index (BVH) shared by every ray-casting stage
     with timer.stage("projection"):
         proj = projection.run(mesh, options=opts)
     with timer.stage("silhouette"):
@@ -81,7 +89,7 @@ def run_pipeline(
         )
     if opts.lifting == "raycast":
         with timer.stage("refinement"):
-            curve = refinement.raycast(mesh, proj, axis)
+            curve = refinement.raycast(mesh, proj, axis, surface)
     else:
         with timer.stage("refinement"):
             rough = refinement.slab_lift(mesh, proj, axis)
@@ -92,9 +100,10 @@ def run_pipeline(
     with timer.stage("decomposition"):
         decomp = decomposition.run(mesh, curve)
     with timer.stage("skeleton"):
-        skel = skeleton.run(mesh, axis, curve, decomp, options=opts)
+        skel = skeleton.run(mesh, axis, curve, decomp, options=opts, surface=surface)
     with timer.stage("skinning"):
-        skin = skinning.run(mesh, skel, options=opts)
+        skin = skinning.run(mesh, skel, options=opts, surface=surface,
+                            progress=_within("skinning", stage_progress))
     with timer.stage("ragdoll"):
         doll = ragdoll.run(mesh, skel, options=opts)
     with timer.stage("export"):
@@ -115,6 +124,13 @@ def run_pipeline(
         curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
         artifacts=artifacts, timings=timings, diagnostics=diagnostics,
     )
+
+
+def _within(stage: str, hook: StageProgressHook | None) -> Callable[[float], None] | None:
+    """The per-stage progress reporter handed to a long stage (None without a hook)."""
+    if hook is None:
+        return None
+    return lambda fraction: hook(stage, fraction)
 
 
 def _diagnostics(mesh: Any, proj: Any, tri: Any, axis: Any, curve: Any, skel: Any,

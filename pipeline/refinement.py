@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 import shapely
-import trimesh
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.geometry import RigSurface
 from autoragdoll.pipeline.results import (
     F64,
     ChordalAxis,
@@ -36,9 +36,15 @@ GAP_SHARE = 0.15  # a gap must exceed this share of the first interval to count
 SECOND_NEIGHBOURS = 4  # the report's four nearest neighbours
 
 
-def raycast(mesh: Mesh, proj: Projection, axis: ChordalAxis) -> CurveSkeleton:
-    """Lift the axis by ray casting along the view direction (first hit interval)."""
-    rig = _rigged_mesh(mesh)
+def raycast(mesh: Mesh, proj: Projection, axis: ChordalAxis,
+            surface: RigSurface | None = None) -> CurveSkeleton:
+    """Lift the axis by ray casting along the view direction (first hit interval).
+
+    ``surface`` is the run's shared ray index over the rigged faces (built when absent).
+    """
+    rig = surface if surface is not None else RigSurface.build(mesh)
+    if rig.empty:
+        raise DegenerateSkeleton("no rigged faces to cast rays against", stage=STAGE)
     branches3: list[F64] = []
     radii: list[F64] = []
     ends: list[tuple[int, int]] = []
@@ -115,15 +121,7 @@ def second_projection(mesh: Mesh, proj: Projection, rough: CurveSkeleton,
 # ----------------------------------------------------------------------------- helpers
 
 
-def _rigged_mesh(mesh: Mesh) -> trimesh.Trimesh:
-    """The rigged faces as a trimesh with a ray intersector (Embree when available)."""
-    keep = mesh.rig_mask[mesh.faces].all(axis=1)
-    if not keep.any():
-        raise DegenerateSkeleton("no rigged faces to cast rays against", stage=STAGE)
-    return trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
-
-
-def _intervals(rig: trimesh.Trimesh, proj: Projection, pts2: F64) -> tuple[F64, F64, F64]:
+def _intervals(rig: RigSurface, proj: Projection, pts2: F64) -> tuple[F64, F64, F64]:
     """Per point: middle depth of the first and of the last interval, and whether two exist.
 
     Returns (first (k,), second (k,), two (k,) bool); NaN where a ray misses.
@@ -132,7 +130,7 @@ def _intervals(rig: trimesh.Trimesh, proj: Projection, pts2: F64) -> tuple[F64, 
     lo = float(proj.depth.min()) - 1.0 - float(np.ptp(proj.depth))
     origins = pts2[:, :1] * u + pts2[:, 1:2] * v + lo * d
     dirs = np.broadcast_to(d, origins.shape)
-    loc, ray, _ = rig.ray.intersects_location(origins, dirs, multiple_hits=True)
+    ray, loc = rig.all_hits(origins, np.ascontiguousarray(dirs))
     k = len(pts2)
     first, second = np.full(k, np.nan), np.full(k, np.nan)
     two = np.zeros(k, bool)

@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
+from autoragdoll.pipeline.geometry import RigSurface, segment_distance
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     F64,
@@ -57,8 +58,11 @@ class _Joints:
 
 
 def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Decomposition, *,
-        options: PipelineOptions) -> Skeleton:
-    """Build the named joint tree and bind every vertex to the bone that drives it."""
+        options: PipelineOptions, surface: RigSurface | None = None) -> Skeleton:
+    """Build the named joint tree and bind every vertex to the bone that drives it.
+
+    ``surface`` is the run's shared ray index over the rigged faces (built when absent).
+    """
     joints = _place_joints(curve, np.deg2rad(options.bend_angle_deg))
     if len(joints.positions) < 2:
         raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
@@ -69,7 +73,7 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     names = _names(order, parent, joints.positions, roles, np.asarray(mesh.up, np.float64))
     remap = {j: i for i, j in enumerate(order)}
     parents = np.array([-1 if parent[j] < 0 else remap[parent[j]] for j in order], np.int64)
-    rig = _rigged(mesh)
+    rig = surface if surface is not None else RigSurface.build(mesh)
     joints = _Joints(_pull_inside(rig, joints.positions), joints.edges, joints.branch_joints,
                      joints.node_joint)
     positions = joints.positions[order]
@@ -78,7 +82,7 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     diag = {
         "joints": len(order),
         "root": names[0],
-        "joints_inside": float(np.mean(rig.contains(positions))) if len(rig.faces) else 0.0,
+        "joints_inside": float(np.mean(rig.contains(positions))) if not rig.empty else 0.0,
         "humanoid": "pelvis" in roles.values(),
     }
     loops = _loop_joints(axis, curve, joints.node_joint, remap, positions)
@@ -408,33 +412,19 @@ def _vertex_joints(mesh: Mesh, decomposition: Decomposition, joints: _Joints,
             cand = np.arange(len(bones_arr))
         for s in range(0, len(idx), CHUNK):
             part = idx[s:s + CHUNK]
-            d = np.round(_segment_distance(mesh.vertices[part], head[cand], tail[cand]) / size,
+            d = np.round(segment_distance(mesh.vertices[part], head[cand], tail[cand]) / size,
                          TIE_DIGITS)
             out[part] = bones_arr[cand[np.argmin(d, axis=1)], 0]
     return out
 
 
-def _segment_distance(p: F64, a: F64, b: F64) -> F64:
-    """(n, m) distances from points to segments a->b."""
-    ab = b - a
-    t = np.einsum("nmk,mk->nm", p[:, None, :] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-24)
-    t = np.clip(t, 0.0, 1.0)
-    closest = a[None] + t[..., None] * ab[None]
-    return np.asarray(np.linalg.norm(p[:, None, :] - closest, axis=2), np.float64)
-
-
-def _rigged(mesh: Mesh) -> trimesh.Trimesh:
-    """The rigged part of the mesh as a trimesh (faces whose vertices are all rigged)."""
-    keep = mesh.rig_mask[mesh.faces].all(axis=1)
-    return trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
-
-
-def _pull_inside(rig: trimesh.Trimesh, positions: F64) -> F64:
+def _pull_inside(surface: RigSurface, positions: F64) -> F64:
     """Move joints that lie outside a closed surface to the middle of the body beneath
     their nearest surface point (a smoothed axis can cut a corner of a thin limb)."""
-    if len(rig.faces) == 0 or not rig.is_watertight:
+    rig = surface.mesh
+    if surface.empty or not rig.is_watertight:
         return positions
-    out = ~rig.contains(positions)
+    out = ~surface.contains(positions)
     if not out.any():
         return positions
     fixed = positions.copy()
@@ -442,7 +432,7 @@ def _pull_inside(rig: trimesh.Trimesh, positions: F64) -> F64:
     inward = -rig.face_normals[tri]
     eps = 1e-6 * float(rig.scale)
     origins = closest + eps * inward
-    loc, ray, _ = rig.ray.intersects_location(origins, inward, multiple_hits=False)
+    ray, loc = surface.first_hits(origins, inward)
     mid = closest + 0.5 * PULL_DEPTH * eps * inward
     mid[ray] = 0.5 * (closest[ray] + loc)
     fixed[np.flatnonzero(out)] = mid

@@ -17,6 +17,16 @@ their weights from their neighbours. ``L`` has no edges between connected compon
 each body diffuses on its own; a body none of whose vertices sees a bone (or every body,
 when ray casting is unavailable) ignores visibility and uses plain nearest-bone heat.
 
+Visibility rays go through the run's shared :class:`~autoragdoll.pipeline.geometry.RigSurface`
+(the rigged faces: unrigged props and eyes do not hide a body's own bones). Candidate bones
+are tested nearest first, and a farther one only while no nearer one is seen (or it ties).
+
+Bodies with up to EXACT_MAX_VERTICES rigged vertices are solved exactly (sparse LU). Larger
+ones use a two-level solve: vertices are aggregated (a grid cell's vertices joined by mesh
+edges inside it, about COARSE_VERTICES aggregates), the system is restricted by a smoothed-
+aggregation prolongation P (``P^T M P x_c = P^T b``), solved exactly there, prolonged, and
+smoothed by Jacobi steps on the full system; cost then grows linearly with the mesh.
+
 Vertices outside ``mesh.rig_mask`` (props, eyes, small parts) move rigidly: each such
 connected component gets weight 1 on the proximal joint of the bone nearest to it, or on
 the root when the skeleton has no bone.
@@ -24,27 +34,48 @@ the root when the skeleton has no bone.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.sparse as sp
-import trimesh
+from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
+from autoragdoll.pipeline.geometry import (
+    DISTANCE_CHUNK,
+    RAY_EPS_REL,
+    TINY,
+    RigSurface,
+    model_size,
+    segment_distances,
+    submesh,
+)
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import F64, I64, BoolA, Mesh, Skeleton, SkinWeights, frozen_array
+
+Progress = Callable[[float], None]
 
 SLOTS = 4  # columns of SkinWeights.joints / .weights
 HEAT_C = 1.0  # Pinocchio's c in H_vv = c / d^2
 CANDIDATE_BONES = 4  # nearest bones tested for visibility per vertex
 TIE_RTOL = 1e-3  # bones this close (relatively) to the nearest visible one share p
 MIN_DISTANCE_REL = 1e-4  # floor of d(v), relative to the bounding-box diagonal
-RAY_EPS_REL = 1e-4  # ray start offset and end slack, relative to the diagonal
 AREA_FLOOR_REL = 1e-6  # floor of a vertex area, relative to the mean vertex area
 MIN_WEIGHT = 1e-3  # weights below this are dropped before renormalising
-DISTANCE_CHUNK = 65_536  # vertices per block of the vertex-to-bone distance matrix
+EXACT_MAX_VERTICES = 30_000  # rigged vertices solved exactly; more use the two-level solve
+COARSE_VERTICES = 12_000  # aggregates the two-level solve aims at
+JACOBI_OMEGA = 2.0 / 3.0  # damping of the prolongation smoother and the Jacobi steps
+SMOOTH_STEPS = 2  # Jacobi steps on the full system after the coarse solve
 
 
-def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> SkinWeights:
-    """Per-vertex weights on at most ``options.max_influences`` joints, rows summing to 1."""
+def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
+        surface: RigSurface | None = None, progress: Progress | None = None) -> SkinWeights:
+    """Per-vertex weights on at most ``options.max_influences`` joints, rows summing to 1.
+
+    ``surface`` is the run's shared ray index (built when absent); ``progress(f)`` is called
+    with the finished share of the stage and may raise to stop it.
+    """
+    report = progress or (lambda f: None)
     verts = np.asarray(mesh.vertices, dtype=np.float64)
     n = len(verts)
     bones = skel.bones
@@ -56,11 +87,13 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> SkinWeights:
     dense = np.zeros((n, len(drivers)), dtype=np.float64)
     rig = np.asarray(mesh.rig_mask, dtype=bool)
     if rig.any():
-        dense[rig] = _heat_weights(mesh, rig, a, b, bone_driver, len(drivers))
+        rays = surface if surface is not None else RigSurface.build(mesh)
+        dense[rig] = _heat_weights(mesh, rig, a, b, bone_driver, len(drivers), rays, report)
     if (~rig).any():
         dense[~rig] = _rigid_weights(mesh, ~rig, a, b, bone_driver, len(drivers))
     slot, weights = _prune(dense, options.max_influences)
     joints = np.where(weights > 0.0, drivers[slot], 0)
+    report(1.0)
     return SkinWeights(joints=frozen_array(joints, np.int64), weights=frozen_array(weights, np.float64))
 
 
@@ -72,35 +105,42 @@ def _single_joint(n: int, root: int) -> SkinWeights:
     return SkinWeights(joints=frozen_array(joints), weights=frozen_array(weights))
 
 
-def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
-    """Distances (p, s) and closest points (p, s, 3) from points (p, 3) to segments a-b (s, 3)."""
-    ab = b - a
-    length2 = np.maximum((ab * ab).sum(axis=1), np.finfo(np.float64).tiny)
-    t = np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / length2
-    closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.linalg.norm(points[:, None, :] - closest, axis=2), closest
-
-
 def _nearest_bones(points: F64, a: F64, b: F64, k: int) -> tuple[I64, F64, F64]:
-    """The k nearest bones of each point, sorted by distance: ids, distances, closest points."""
-    p = len(points)
+    """The k nearest bones of each point, sorted by distance: ids, distances, closest points.
+
+    Candidates are chosen on squared distances from matrix products (centred coordinates),
+    then measured exactly.
+    """
+    p, s = len(points), len(a)
     ids = np.empty((p, k), dtype=np.int64)
     dist = np.empty((p, k), dtype=np.float64)
     near = np.empty((p, k, 3), dtype=np.float64)
+    centre = 0.5 * (a.min(axis=0) + b.max(axis=0))
+    ca, ab = a - centre, b - a
+    length2 = np.maximum((ab * ab).sum(axis=1), TINY)
     for lo in range(0, p, DISTANCE_CHUNK):
         hi = min(lo + DISTANCE_CHUNK, p)
-        d, c = segment_distances(points[lo:hi], a, b)
-        part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.tile(
-            np.arange(d.shape[1]), (hi - lo, 1))
-        order = np.argsort(np.take_along_axis(d, part, axis=1), axis=1, kind="stable")
-        sel = np.take_along_axis(part, order, axis=1)
-        ids[lo:hi] = sel
-        dist[lo:hi] = np.take_along_axis(d, sel, axis=1)
-        near[lo:hi] = np.take_along_axis(c, sel[..., None], axis=1)
+        x = points[lo:hi] - centre
+        if k < s:
+            xa = x @ ca.T  # (q, s)
+            t = np.clip((x @ ab.T - (ca * ab).sum(axis=1)) / length2, 0.0, 1.0)
+            d2 = ((x * x).sum(axis=1)[:, None] - 2.0 * xa + (ca * ca).sum(axis=1)
+                  + t * (2.0 * ((ca * ab).sum(axis=1) - x @ ab.T) + t * length2))
+            part = np.argpartition(d2, k - 1, axis=1)[:, :k]
+        else:
+            part = np.tile(np.arange(s), (hi - lo, 1))
+        tt = np.clip(np.einsum("qck,qck->qc", x[:, None, :] - ca[part], ab[part])
+                     / length2[part], 0.0, 1.0)
+        c = a[part] + tt[..., None] * ab[part]
+        d = np.linalg.norm(points[lo:hi, None, :] - c, axis=2)
+        order = np.argsort(d, axis=1, kind="stable")
+        ids[lo:hi] = np.take_along_axis(part, order, axis=1)
+        dist[lo:hi] = np.take_along_axis(d, order, axis=1)
+        near[lo:hi] = np.take_along_axis(c, order[..., None], axis=1)
     return ids, dist, near
 
 
-def _visible(tm: trimesh.Trimesh, origins: F64, targets: F64, eps: float) -> BoolA:
+def _visible(surface: RigSurface, origins: F64, targets: F64, eps: float) -> BoolA:
     """(r,) True where the segment origin -> target does not cross the surface."""
     delta = targets - origins
     length = np.linalg.norm(delta, axis=1)
@@ -111,55 +151,31 @@ def _visible(tm: trimesh.Trimesh, origins: F64, targets: F64, eps: float) -> Boo
     direction = delta[idx] / length[idx, None]
     start = origins[idx] + eps * direction
     reach = length[idx] - 2.0 * eps
-    blocked = _occluded_embree(tm, start, direction, reach)
-    if blocked is None:
-        blocked = _occluded_trimesh(tm, start, direction, reach)
-    out[idx[blocked]] = False
+    out[idx[surface.occluded(start, direction, reach)]] = False
     return out
 
 
-def _occluded_embree(tm: trimesh.Trimesh, start: F64, direction: F64, reach: F64
-                     ) -> BoolA | None:
-    """Any-hit occlusion queries with Embree (None when embreex is not installed)."""
-    try:
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-    except ImportError:
-        return None
-    verts = np.asarray(tm.vertices, np.float64)
-    corner = verts.min(axis=0)
-    scale = 1.0 / max(float(np.ptp(verts, axis=0).max()), np.finfo(float).tiny)
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene=scene, vertices=((verts - corner) * scale).astype(np.float32),
-                 indices=np.asarray(tm.faces, np.int32))
-    hit = scene.run(((start - corner) * scale).astype(np.float32), direction.astype(np.float32),
-                    dists=(reach * scale).astype(np.float32), query="OCCLUDED")
-    return np.asarray(hit) >= 0
+def _visibility(surface: RigSurface, verts: F64, dist: F64, near: F64, eps: float, dmin: float
+                ) -> BoolA:
+    """(p, k) visibility of each candidate bone's closest point, nearest candidates first.
 
-
-def _occluded_trimesh(tm: trimesh.Trimesh, start: F64, direction: F64, reach: F64) -> BoolA:
-    """First-hit queries through trimesh's ray interface (slow fallback)."""
-    blocked = np.zeros(len(start), dtype=bool)
-    locations, index_ray, _ = tm.ray.intersects_location(start, direction, multiple_hits=False)
-    if len(index_ray):
-        hit_t = np.einsum("rk,rk->r", locations - start[index_ray], direction[index_ray])
-        blocked[index_ray[hit_t < reach[index_ray]]] = True
-    return blocked
-
-
-def _visibility(mesh: Mesh, verts: F64, near: F64, eps: float) -> BoolA:
-    """(p, k) visibility of each candidate bone's closest point; all True if rays fail."""
+    Candidate c is tested only where no nearer candidate is seen or where it ties with the
+    nearest seen one (the only candidates :func:`_heat_sources` reads); the others stay
+    False, which is what they would be read as.
+    """
     p, k = near.shape[:2]
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    if len(faces) == 0:
-        return np.ones((p, k), dtype=bool)
-    tm = trimesh.Trimesh(vertices=np.asarray(mesh.vertices), faces=faces, process=False)
-    origins = np.repeat(verts, k, axis=0)
-    try:
-        vis = _visible(tm, origins, near.reshape(-1, 3), eps)
-    except (ValueError, RuntimeError, MemoryError):
-        return np.ones((p, k), dtype=bool)
-    return vis.reshape(p, k)
+    vis = np.zeros((p, k), dtype=bool)
+    best = np.full(p, np.inf)
+    for c in range(k):
+        need = np.flatnonzero(~np.isfinite(best) | (dist[:, c] <= best * (1.0 + TIE_RTOL)
+                                                     + dmin * TIE_RTOL))
+        if len(need) == 0:
+            break
+        seen = _visible(surface, verts[need], near[need, c], eps)
+        vis[need, c] = seen
+        hit = need[seen]
+        best[hit] = np.minimum(best[hit], dist[hit, c])
+    return vis
 
 
 def _heat_sources(
@@ -182,57 +198,94 @@ def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
     """Cotangent stiffness matrix (n, n) with cotangents clamped >= 0, and vertex areas (n,)."""
     n = len(verts)
     tri = verts[faces]
+    # |e1 x e2| is twice the face area at every corner
+    double_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    safe = np.where(double_area > 0.0, double_area, 1.0)
     cot = np.zeros((len(faces), 3), dtype=np.float64)
     for c in range(3):
         e1 = tri[:, (c + 1) % 3] - tri[:, c]
         e2 = tri[:, (c + 2) % 3] - tri[:, c]
-        cross = np.linalg.norm(np.cross(e1, e2), axis=1)
-        dot = np.einsum("fk,fk->f", e1, e2)
-        cot[:, c] = np.where(cross > 0.0, dot / np.where(cross > 0.0, cross, 1.0), 0.0)
+        cot[:, c] = np.where(double_area > 0.0, np.einsum("fk,fk->f", e1, e2) / safe, 0.0)
     cot = np.clip(cot, 0.0, None)
     # the angle at corner c faces the edge joining corners c+1 and c+2
     i = np.concatenate([faces[:, (c + 1) % 3] for c in range(3)])
     j = np.concatenate([faces[:, (c + 2) % 3] for c in range(3)])
     w = 0.5 * cot.T.ravel()
-    off = sp.coo_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
-                        shape=(n, n)).tocsr()
+    off = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                        shape=(n, n))
     stiffness = sp.diags(np.asarray(off.sum(axis=1)).ravel()) - off
-    face_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    area = np.bincount(faces.ravel(), weights=np.repeat(face_area / 3.0, 3), minlength=n).astype(
-        np.float64)
+    area = np.bincount(faces.ravel(), weights=np.repeat(0.5 * double_area / 3.0, 3),
+                       minlength=n).astype(np.float64)
     return stiffness.tocsr(), area
 
 
-def _submesh_faces(faces: I64, keep: BoolA) -> tuple[I64, I64]:
-    """Faces with every corner kept, renumbered into the kept vertices; and the kept ids."""
-    kept = np.flatnonzero(keep)
-    remap = np.full(len(keep), -1, dtype=np.int64)
-    remap[kept] = np.arange(len(kept))
-    sub = faces[keep[faces].all(axis=1)]
-    return remap[sub], kept
-
-
-def _heat_weights(
-    mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_drivers: int
-) -> F64:
+def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_drivers: int,
+                  surface: RigSurface, report: Progress) -> F64:
     """Dense (r, j) diffused weights of the rigged vertices."""
-    faces, kept = _submesh_faces(np.asarray(mesh.faces, dtype=np.int64), rig)
+    faces, kept = submesh(np.asarray(mesh.faces, dtype=np.int64), rig)
     verts = np.asarray(mesh.vertices, dtype=np.float64)[kept]
-    diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0))) or 1.0
+    diag = model_size(mesh.vertices)
     dmin = MIN_DISTANCE_REL * diag
     k = min(CANDIDATE_BONES, len(a))
     ids, dist, near = _nearest_bones(verts, a, b, k)
-    visible = _visibility(mesh, verts, near, RAY_EPS_REL * diag)
+    report(0.15)
+    visible = _visibility(surface, verts, dist, near, RAY_EPS_REL * diag, dmin)
+    report(0.45)
     component = np.asarray(mesh.component, dtype=np.int64)[kept]
     visible = _blind_components_see_all(visible, component)
     heat, target = _heat_sources(dist, ids, visible, bone_driver, n_drivers, dmin)
     stiffness, area = cotangent_stiffness(verts, faces)
-    area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), np.finfo(float).tiny))
+    area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), TINY))
     system = (stiffness + sp.diags(area * heat)).tocsc()
+    rhs = (area * heat)[:, None] * target
+    report(0.55)
+    if len(verts) <= EXACT_MAX_VERTICES:
+        return _solve_exact(system, rhs)
+    return _solve_two_level(system, rhs, verts, faces, report)
+
+
+def _solve_exact(system: sp.csc_matrix, rhs: F64) -> F64:
+    """Sparse LU solve of the symmetric positive definite system, every column at once."""
     solve = splu(system, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                  options={"SymmetricMode": True})
-    rhs = (area * heat)[:, None] * target
     return np.asarray(solve.solve(rhs), dtype=np.float64)
+
+
+def _aggregates(verts: F64, faces: I64, target: int) -> I64:
+    """(n,) aggregate label of each vertex: a grid cell's vertices joined by edges inside it.
+
+    The cell is sized for about ``target`` aggregates; touching parts (two legs, a shell's
+    two sides) never share an aggregate unless an edge joins them within the cell.
+    """
+    n = len(verts)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    lo = verts.min(axis=0)
+    length = float(np.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=1).mean())
+    cell = max(length * np.sqrt(n / max(target, 1)), TINY)
+    key = np.floor((verts - lo) / cell).astype(np.int64)
+    flat = (key[:, 0] * (key[:, 1].max() + 1) + key[:, 1]) * (key[:, 2].max() + 1) + key[:, 2]
+    inner = edges[flat[edges[:, 0]] == flat[edges[:, 1]]]
+    graph = sp.coo_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    return np.asarray(label, np.int64)
+
+
+def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, faces: I64,
+                     report: Progress) -> F64:
+    """Smoothed-aggregation coarse solve, prolonged and Jacobi-smoothed on the full system."""
+    a = system.tocsr()
+    label = _aggregates(verts, faces, COARSE_VERTICES)
+    n, c = len(verts), int(label.max()) + 1
+    tentative = sp.csr_matrix((np.ones(n), (np.arange(n), label)), shape=(n, c))
+    inv_diag = 1.0 / np.maximum(a.diagonal(), TINY)
+    prolong = (tentative - JACOBI_OMEGA * sp.diags(inv_diag) @ (a @ tentative)).tocsr()
+    coarse = (prolong.T @ a @ prolong).tocsc()
+    report(0.7)
+    x = prolong @ _solve_exact(coarse, prolong.T @ rhs)
+    report(0.85)
+    for _ in range(SMOOTH_STEPS):
+        x += JACOBI_OMEGA * inv_diag[:, None] * (rhs - a @ x)
+    return np.asarray(x, dtype=np.float64)
 
 
 def _blind_components_see_all(visible: BoolA, component: I64) -> BoolA:

@@ -1,0 +1,386 @@
+"""Geometry shared by the stages: segment distances, the rigged submesh, surface sampling,
+tolerances, and the one ray index that every ray-casting stage uses.
+
+Tolerance policy (one for the whole pipeline):
+
+* divisions guard their denominator with :data:`TINY` (so a zero-length bone measures to
+  its first end and a zero vector stays zero);
+* geometric tolerances are relative: a length below ``REL_EPS * size`` (``size`` the
+  model's bounding-box diagonal, :func:`model_size`) is zero, ray offsets are
+  ``RAY_EPS_REL * size``.
+
+Ray casting goes through :class:`RigSurface`, built once per run from the rigged faces: it
+holds one BVH (Embree through ``embreex`` when importable, else :class:`GridRays`, a
+chunked numpy uniform grid with bounded memory) shared by refinement, skeleton containment
+and skinning visibility.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from autoragdoll.pipeline.results import F64, I64, BoolA, Mesh
+
+log = logging.getLogger(__name__)
+
+TINY = float(np.finfo(np.float64).tiny)  # floor of every denominator
+REL_EPS = 1e-9  # lengths below this share of the model size are zero
+RAY_EPS_REL = 1e-4  # ray start offset and end slack, share of the model size
+DISTANCE_CHUNK = 65_536  # points per block of a point-to-segment distance matrix
+
+
+# ----------------------------------------------------------------------------- measures
+
+
+def model_size(vertices: F64) -> float:
+    """Bounding-box diagonal of ``vertices`` (n, 3); 1.0 for an empty or single point."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    if len(v) == 0:
+        return 1.0
+    return float(np.linalg.norm(np.ptp(v, axis=0))) or 1.0
+
+
+def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
+    """Distances (p, s) and closest points (p, s, 3) from points (p, 3) to segments a-b (s, 3)."""
+    ab = b - a
+    length2 = np.maximum((ab * ab).sum(axis=1), TINY)
+    t = np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / length2
+    closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None, :] - closest, axis=2), closest
+
+
+def segment_distance(points: F64, a: F64, b: F64) -> F64:
+    """(p, s) distances from points (p, 3) to segments a-b (s, 3), in blocks of points."""
+    out = np.empty((len(points), len(a)), np.float64)
+    for lo in range(0, len(points), DISTANCE_CHUNK):
+        out[lo:lo + DISTANCE_CHUNK] = segment_distances(points[lo:lo + DISTANCE_CHUNK], a, b)[0]
+    return out
+
+
+# ----------------------------------------------------------------------------- submesh
+
+
+def rigged_faces(mesh: Mesh) -> I64:
+    """(m, 3) int64 faces whose three vertices are all rigged, in the mesh's numbering."""
+    f = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
+    keep = np.asarray(mesh.rig_mask, bool)[f].all(axis=1) if len(f) else np.zeros(0, bool)
+    return np.asarray(f[keep], np.int64)
+
+
+def submesh(faces: I64, keep: BoolA) -> tuple[I64, I64]:
+    """Faces with every corner kept, renumbered into the kept vertices; and the kept ids."""
+    kept = np.flatnonzero(keep)
+    remap = np.full(len(keep), -1, dtype=np.int64)
+    remap[kept] = np.arange(len(kept))
+    sub = faces[keep[faces].all(axis=1)]
+    return remap[sub], kept
+
+
+def triangle_areas(tri: F64) -> F64:
+    """Areas (m,) of triangles (m, 3, 3)."""
+    a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    out: F64 = 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    return out
+
+
+def sample_triangles(tri: F64, areas: F64, count: int, rng: np.random.Generator
+                     ) -> tuple[F64, I64]:
+    """``count`` area-uniform random points on triangles (m, 3, 3) and each one's triangle.
+
+    Deterministic for a seeded ``rng``: one draw picks the triangles, one the barycentrics.
+    """
+    cdf = np.cumsum(areas)
+    idx = np.minimum(np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right"), len(tri) - 1)
+    r1, r2 = rng.random((2, count))
+    flip = r1 + r2 > 1.0
+    r1, r2 = np.where(flip, 1.0 - r1, r1), np.where(flip, 1.0 - r2, r2)
+    t = tri[idx]
+    out: F64 = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    return out, np.asarray(idx, np.int64)
+
+
+def sample_surface(vertices: F64, faces: I64, count: int, rng: np.random.Generator
+                   ) -> tuple[F64, I64]:
+    """(count, 3) area-uniform random points on ``faces`` of ``vertices`` and their face ids."""
+    tri = np.asarray(vertices, np.float64)[faces]
+    return sample_triangles(tri, triangle_areas(tri), count, rng)
+
+
+# ----------------------------------------------------------------------------- rays
+
+
+@functools.cache
+def embree_available() -> bool:
+    """True when Embree (``embreex``) can be imported; warns once when it cannot."""
+    try:
+        from embreex import rtcore_scene  # noqa: F401
+    except ImportError:
+        log.warning("embreex is not installed: ray queries use the slower numpy grid backend "
+                    "(GridRays); install embreex for the fast Embree backend")
+        return False
+    return True
+
+
+@dataclass(frozen=True, slots=True)
+class RigSurface:
+    """The rigged faces of a mesh and the one ray index built over them.
+
+    mesh : trimesh.Trimesh over all mesh vertices (unreferenced ones included) and the
+        rigged faces; its ``ray`` is the shared index (Embree, or :class:`GridRays`)
+    size : model size (bounding-box diagonal of every vertex)
+    backend : "embree" or "grid"
+    """
+
+    mesh: trimesh.Trimesh
+    size: float
+    backend: str
+
+    @staticmethod
+    def build(mesh: Mesh) -> RigSurface:
+        """The rigged surface of ``mesh`` with its ray index (built lazily, then kept)."""
+        faces = rigged_faces(mesh)
+        tm = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), faces, process=False)
+        backend = "embree" if embree_available() else "grid"
+        if backend == "embree":
+            from trimesh.ray import ray_pyembree
+
+            tm.ray = ray_pyembree.RayMeshIntersector(tm)
+        else:
+            tm.ray = GridRays(tm)
+        return RigSurface(mesh=tm, size=model_size(mesh.vertices), backend=backend)
+
+    @property
+    def empty(self) -> bool:
+        return len(self.mesh.faces) == 0
+
+    def all_hits(self, origins: F64, directions: F64) -> tuple[I64, F64]:
+        """Every surface crossing of the rays: (ray index (h,), hit point (h, 3))."""
+        if self.empty or len(origins) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float64)
+        loc, ray, _ = self.mesh.ray.intersects_location(origins, directions, multiple_hits=True)
+        return np.asarray(ray, np.int64), np.asarray(loc, np.float64).reshape(-1, 3)
+
+    def first_hits(self, origins: F64, directions: F64) -> tuple[I64, F64]:
+        """The first crossing of each ray that hits: (ray index (h,), hit point (h, 3))."""
+        if self.empty or len(origins) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float64)
+        loc, ray, _ = self.mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+        return np.asarray(ray, np.int64), np.asarray(loc, np.float64).reshape(-1, 3)
+
+    def occluded(self, start: F64, direction: F64, reach: F64) -> BoolA:
+        """(r,) True where the segment start + [0, reach] * direction (unit) crosses the surface."""
+        if self.empty or len(start) == 0:
+            return np.zeros(len(start), bool)
+        ray = self.mesh.ray
+        if isinstance(ray, GridRays):
+            return ray.occluded(start, direction, reach)
+        wrap = ray._scene  # trimesh's scaled Embree scene: the same BVH, any-hit query
+        hit = wrap.run(start, direction, dists=np.asarray(reach * wrap.scale, np.float32),
+                       query="OCCLUDED")
+        return np.asarray(hit) >= 0
+
+    def contains(self, points: F64) -> BoolA:
+        """(p,) True for points inside the rigged surface (ray parity)."""
+        if self.empty or len(points) == 0:
+            return np.zeros(len(points), bool)
+        from trimesh.ray.ray_util import contains_points
+
+        return np.asarray(contains_points(self.mesh.ray, np.asarray(points, np.float64)), bool)
+
+
+GRID_TRIANGLES_PER_CELL = 4.0  # target mean triangles per occupied grid cell
+GRID_MAX_CELLS = 256  # cells along the longest axis at most
+GRID_STEP_BUDGET = 16_384  # ray steps (of one cell) traversed per batch: bounds memory
+GRID_PAIR_BUDGET = 1 << 18  # (ray, triangle) pairs tested per batch
+
+
+class GridRays:
+    """Exact ray-triangle queries through a uniform grid, in bounded batches (no Embree).
+
+    The grid's cell is sized to hold about GRID_TRIANGLES_PER_CELL triangles; a ray visits
+    the cells its path overlaps, one cell-long step at a time, and is tested (Moller-
+    Trumbore, edges inclusive) against the triangles listed there. Memory per batch is
+    bounded by GRID_STEP_BUDGET and GRID_PAIR_BUDGET, whatever the mesh.
+    Implements the part of trimesh's intersector interface that the pipeline uses.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        self.mesh = mesh
+        v = np.asarray(mesh.vertices, np.float64)
+        f = np.asarray(mesh.faces, np.int64)
+        self._tri = v[f] if len(f) else np.zeros((0, 3, 3))
+        used = self._tri.reshape(-1, 3)
+        self._lo = used.min(axis=0) if len(used) else np.zeros(3)
+        hi = used.max(axis=0) if len(used) else np.ones(3)
+        extent = np.maximum(hi - self._lo, 0.0)
+        size = float(np.linalg.norm(extent)) or 1.0
+        self._eps = REL_EPS * size
+        self._cell = self._cell_size(extent, size)
+        self._res = np.maximum(np.ceil(extent / self._cell).astype(np.int64), 1)
+        self._start, self._items = self._bin_triangles()
+
+    def _cell_size(self, extent: F64, size: float) -> float:
+        """Cell edge: triangles' mean box size scaled for the target occupancy, capped."""
+        if len(self._tri) == 0:
+            return size
+        # a cell the surface crosses holds about 1.5 cell^2 of it
+        area = float(np.mean(triangle_areas(self._tri)))
+        cell = max(float(np.sqrt(GRID_TRIANGLES_PER_CELL * area / 1.5)), REL_EPS * size)
+        return max(cell, float(extent.max()) / GRID_MAX_CELLS, TINY)
+
+    def _cells(self, pts: F64) -> I64:
+        """(k, 3) cell coordinates of points, clipped into the grid."""
+        c = np.floor((pts - self._lo) / self._cell).astype(np.int64)
+        return np.asarray(np.clip(c, 0, self._res - 1), np.int64)
+
+    def _flat(self, c: I64) -> I64:
+        return np.asarray((c[:, 0] * self._res[1] + c[:, 1]) * self._res[2] + c[:, 2], np.int64)
+
+    def _bin_triangles(self) -> tuple[I64, I64]:
+        """CSR of cell -> triangles whose box overlaps it: (cells + 1,) starts and items."""
+        n_cells = int(np.prod(self._res))
+        if len(self._tri) == 0:
+            return np.zeros(n_cells + 1, np.int64), np.zeros(0, np.int64)
+        clo = self._cells(self._tri.min(axis=1) - self._eps)
+        span = self._cells(self._tri.max(axis=1) + self._eps) - clo + 1
+        count = span.prod(axis=1)
+        tri = np.repeat(np.arange(len(self._tri)), count)
+        k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+        sx, sy = span[tri, 0], span[tri, 1]
+        cell = clo[tri] + np.stack([k % sx, (k // sx) % sy, k // (sx * sy)], axis=1)
+        flat = self._flat(cell)
+        order = np.argsort(flat, kind="stable")
+        start = np.zeros(n_cells + 1, np.int64)
+        np.cumsum(np.bincount(flat, minlength=n_cells), out=start[1:])
+        return start, np.asarray(tri[order], np.int64)
+
+    def _clip(self, origins: F64, dirs: F64, reach: F64) -> tuple[F64, F64]:
+        """Entry and exit distances of each ray within the grid box and [0, reach]."""
+        hi = self._lo + self._res * self._cell
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dirs
+            t1, t2 = (self._lo - self._eps - origins) * inv, (hi + self._eps - origins) * inv
+        t1 = np.where(np.isnan(t1), -np.inf, t1)
+        t2 = np.where(np.isnan(t2), np.inf, t2)
+        near = np.maximum(np.minimum(t1, t2).max(axis=1), 0.0)
+        far = np.minimum(np.maximum(t1, t2).min(axis=1), reach)
+        return near, far
+
+    def _hits(self, origins: F64, dirs: F64, reach: F64) -> tuple[I64, F64, I64]:
+        """All hits with 0 < t <= reach: (ray, t, triangle), sorted by ray then t."""
+        rays, ts, tris = [], [], []
+        near, far = self._clip(origins, dirs, reach)
+        steps = np.where(far >= near, np.ceil((far - near) / self._cell).astype(np.int64) + 1, 0)
+        lo = 0
+        bounds = np.cumsum(steps)
+        while lo < len(origins):
+            hi = int(np.searchsorted(bounds, bounds[lo] - steps[lo] + GRID_STEP_BUDGET, "right"))
+            hi = max(hi, lo + 1)
+            r, t, f = self._batch(np.arange(lo, hi), origins, dirs, near, far, steps)
+            rays.append(r)
+            ts.append(t)
+            tris.append(f)
+            lo = hi
+        ray, t, tri = np.concatenate(rays), np.concatenate(ts), np.concatenate(tris)
+        order = np.lexsort((t, ray))
+        return ray[order], t[order], tri[order]
+
+    def _batch(self, idx: I64, origins: F64, dirs: F64, near: F64, far: F64, steps: I64
+               ) -> tuple[I64, F64, I64]:
+        """Hits of the rays ``idx``: candidate triangles from every cell along each path."""
+        s = steps[idx]
+        ray = np.repeat(idx, s)
+        k = np.arange(int(s.sum())) - np.repeat(np.cumsum(s) - s, s)
+        t0 = np.minimum(near[ray] + k * self._cell, far[ray])
+        t1 = np.minimum(t0 + self._cell, far[ray])
+        a = origins[ray] + t0[:, None] * dirs[ray]
+        b = origins[ray] + t1[:, None] * dirs[ray]
+        ca, cb = self._cells(np.minimum(a, b)), self._cells(np.maximum(a, b))
+        corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+        cells = np.minimum(ca[:, None, :] + corners[None] * (cb - ca)[:, None, :], cb[:, None, :])
+        key = _sorted_unique(ray[:, None] * int(np.prod(self._res))
+                             + self._flat(cells.reshape(-1, 3)).reshape(-1, 8))
+        n_cells = int(np.prod(self._res))
+        cray, cell = key // n_cells, key % n_cells
+        count = self._start[cell + 1] - self._start[cell]
+        out_r, out_t, out_f = [], [], []
+        bounds = np.cumsum(count)
+        lo = 0
+        while lo < len(cell):
+            hi = max(int(np.searchsorted(bounds, bounds[lo] - count[lo] + GRID_PAIR_BUDGET,
+                                         "right")), lo + 1)
+            c = count[lo:hi]
+            pr = np.repeat(cray[lo:hi], c)
+            j = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+            pf = self._items[np.repeat(self._start[cell[lo:hi]], c) + j]
+            t, ok = self._intersect(origins[pr], dirs[pr], pf)
+            ok &= (t > 0.0) & (t <= far[pr] + self._eps)
+            out_r.append(pr[ok])
+            out_t.append(t[ok])
+            out_f.append(pf[ok])
+            lo = hi
+        if not out_r:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+        return np.concatenate(out_r), np.concatenate(out_t), np.concatenate(out_f)
+
+    def _intersect(self, o: F64, d: F64, f: I64) -> tuple[F64, BoolA]:
+        """Moller-Trumbore distance along each ray to its triangle, and whether it hits."""
+        tri = self._tri[f]
+        e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        p = np.cross(d, e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        ok = np.abs(det) > TINY
+        inv = 1.0 / np.where(ok, det, 1.0)
+        s = o - tri[:, 0]
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        v = np.einsum("ij,ij->i", d, q) * inv
+        t = np.einsum("ij,ij->i", e2, q) * inv
+        tol = 1e-12
+        ok &= (u >= -tol) & (v >= -tol) & (u + v <= 1.0 + tol)
+        return t, ok
+
+    def _dedupe(self, ray: I64, t: F64) -> BoolA:
+        """Keep one of hits closer than the tolerance on the same ray (a shared edge)."""
+        keep = np.ones(len(ray), bool)
+        if len(ray) > 1:
+            keep[1:] = (ray[1:] != ray[:-1]) | (np.diff(t) > self._eps)
+        return keep
+
+    def intersects_location(self, ray_origins: Any, ray_directions: Any,
+                            multiple_hits: bool = True, **_: Any) -> tuple[F64, I64, I64]:
+        """trimesh's interface: (hit points (h, 3), ray index (h,), triangle index (h,))."""
+        o = np.asarray(ray_origins, np.float64).reshape(-1, 3)
+        d = np.asarray(ray_directions, np.float64).reshape(-1, 3)
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), TINY)
+        ray, t, tri = self._hits(o, d, np.full(len(o), np.inf))
+        keep = self._dedupe(ray, t)
+        if not multiple_hits:
+            keep &= np.concatenate([[True], ray[1:] != ray[:-1]]) if len(ray) else keep
+        ray, t, tri = ray[keep], t[keep], tri[keep]
+        return o[ray] + t[:, None] * d[ray], ray, tri
+
+    def occluded(self, start: F64, direction: F64, reach: F64) -> BoolA:
+        """(r,) True where a unit ray meets a triangle within ``reach``."""
+        ray, _, _ = self._hits(np.asarray(start, np.float64), np.asarray(direction, np.float64),
+                               np.asarray(reach, np.float64))
+        out = np.zeros(len(start), bool)
+        out[ray] = True
+        return out
+
+
+def _sorted_unique(a: I64) -> I64:
+    """Sorted distinct values of an integer array (sort-based)."""
+    s = np.sort(a, axis=None)
+    keep = np.ones(len(s), bool)
+    keep[1:] = s[1:] != s[:-1]
+    return np.asarray(s[keep], np.int64)
