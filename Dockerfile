@@ -18,7 +18,7 @@ COPY pipeline ./pipeline
 COPY service ./service
 COPY worker ./worker
 COPY openapi ./openapi
-RUN pip install --no-cache-dir ".[fast]"
+RUN pip install --no-cache-dir .
 
 RUN useradd --create-home --uid 1000 autoragdoll && mkdir -p /data && chown autoragdoll /data
 USER autoragdoll

@@ -1,43 +1,139 @@
-"""Whole-pipeline stage timings from ~1k to ~200k vertices on the procedural humanoid.
+"""Whole-pipeline cost per mesh size and ray backend, against a bare trimesh load.
 
-Run from the repository root: ``python -m bench.bench_pipeline [--max-segments 200]``.
-Prints one row per mesh size with every stage's seconds, and the growth exponent of the
-total (log time / log vertices) between the smallest and the largest mesh.
+Run from the repository root: ``python -m bench.bench_pipeline``. For each size (about 1k,
+10k, 50k, 200k and 500k vertices of the procedural humanoid, written as GLB) and each ray
+backend it runs ``run_pipeline`` on the file's bytes in a fresh child process pinned to one
+core (one BLAS thread), and prints one row: every stage's seconds, the total, the child's
+peak RSS, microseconds per vertex, the time trimesh takes just to load the same file, and
+the ratio of the two (the figure that holds across machines).
+
+``embree`` is the default install's fast path; ``fallback`` runs the same child with
+``embreex`` hidden (its import fails), so the numpy grid backend is what really runs.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-from autoragdoll.pipeline import samples
-from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.orchestrator import STAGES, run_pipeline
+SIZES = (1_000, 10_000, 50_000, 200_000, 500_000)
+BACKENDS = ("embree", "fallback")
+VERTICES_PER_SEGMENT2 = 7.4  # the humanoid's vertex count is about this times segments^2
 
-SEGMENTS = (10, 24, 48, 96, 140, 200)
+
+def _make_mesh(target: int, figure: str, folder: Path) -> tuple[Path, int]:
+    """A GLB of the procedural figure with the vertex count closest to ``target``."""
+    from autoragdoll.pipeline import samples
+
+    seg = max(6, round((target / VERTICES_PER_SEGMENT2) ** 0.5))
+    best: tuple[int, int, object] | None = None
+    for s in (seg - 1, seg, seg + 1):
+        tm = samples.make(figure, segments=s).mesh
+        n = len(tm.vertices)
+        if best is None or abs(n - target) < abs(best[0] - target):
+            best = (n, s, tm)
+    assert best is not None
+    path = folder / f"{figure}_{target}.glb"
+    path.write_bytes(best[2].export(file_type="glb"))  # type: ignore[attr-defined]
+    return path, best[0]
+
+
+def _child(path: str, backend: str) -> None:
+    """Run the pipeline once on ``path`` and print one JSON line of measurements."""
+    if backend == "fallback":
+        sys.modules["embreex"] = None  # type: ignore[assignment]  # import embreex now fails
+    import resource
+
+    import trimesh
+
+    from autoragdoll.pipeline import geometry
+    from autoragdoll.pipeline.options import PipelineOptions
+    from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+
+    data = Path(path).read_bytes()
+    t0 = time.perf_counter()
+    res = run_pipeline(MeshSource(data, "glb"), PipelineOptions())
+    wall = time.perf_counter() - t0
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    load = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        trimesh.load(path, force="mesh", process=False)
+        load = min(load, time.perf_counter() - t)
+    print(json.dumps({
+        "backend": "embree" if geometry.embree_available() else "fallback",
+        "vertices": len(res.mesh.vertices), "stages": res.timings["stages"],
+        "total": res.timings["total"], "wall": wall, "peak_mb": peak_kb / 1024.0, "load": load,
+    }))
+
+
+def _run_child(path: Path, backend: str) -> dict[str, object]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+           "MKL_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "bench.bench_pipeline", "--child", str(path), backend]
+    if hasattr(os, "sched_getaffinity"):
+        core = min(os.sched_getaffinity(0))
+        cmd = ["taskset", "-c", str(core), *cmd] if _has_taskset() else cmd
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise SystemExit(f"child failed ({backend}, {path.name}):\n{out.stderr[-2000:]}")
+    row: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
+    if row["backend"] != backend:
+        raise SystemExit(f"asked for {backend} but the child ran {row['backend']}")
+    return row
+
+
+def _has_taskset() -> bool:
+    from shutil import which
+
+    return which("taskset") is not None
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--max-segments", type=int, default=200)
-    ap.add_argument("--figure", default="humanoid", choices=samples.NAMES)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default=",".join(map(str, SIZES)),
+                    help="comma-separated target vertex counts")
+    ap.add_argument("--backends", default=",".join(BACKENDS), help="embree,fallback")
+    ap.add_argument("--figure", default="humanoid")
+    ap.add_argument("--json", type=Path, help="also write the rows to this file")
+    ap.add_argument("--child", nargs=2, metavar=("GLB", "BACKEND"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.child:
+        _child(*args.child)
+        return
+    from autoragdoll.pipeline.orchestrator import STAGES
+
     cols = list(STAGES)
-    print("vertices " + " ".join(f"{c[:12]:>12s}" for c in cols) + "      total")
-    rows: list[tuple[int, float]] = []
-    for seg in (s for s in SEGMENTS if s <= args.max_segments):
-        mesh = samples.to_mesh(samples.make(args.figure, segments=seg))
-        t0 = time.perf_counter()
-        res = run_pipeline(mesh, PipelineOptions())
-        wall = time.perf_counter() - t0
-        st = res.timings["stages"]
-        n = len(mesh.vertices)
-        rows.append((n, wall))
-        print(f"{n:8d} " + " ".join(f"{st.get(c, 0.0):12.3f}" for c in cols) + f" {wall:10.3f}")
-    if len(rows) >= 2:
-        (n0, t0_), (n1, t1) = rows[0], rows[-1]
-        print(f"growth exponent of total: {math.log(t1 / t0_) / math.log(n1 / n0):.2f}")
+    short = {c: c.replace("mesh_loading", "load").replace("decomposition", "decomp")
+             .replace("triangulation", "triang").replace("chordal_axis", "axis")
+             .replace("refinement", "refine").replace("projection", "project")
+             .replace("silhouette", "silhou") for c in cols}
+    head = (f"{'target':>7s} {'backend':>8s} {'verts':>7s} "
+            + " ".join(f"{short[c]:>8s}" for c in cols)
+            + f" {'total':>7s} {'peakMB':>7s} {'us/vert':>8s} {'trimesh':>8s} {'ratio':>6s}")
+    print(head, flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in (int(s) for s in args.sizes.split(",")):
+            path, _ = _make_mesh(size, args.figure, Path(tmp))
+            for backend in args.backends.split(","):
+                row = _run_child(path, backend)
+                st: dict[str, float] = row["stages"]  # type: ignore[assignment]
+                n, total = int(row["vertices"]), float(row["total"])  # type: ignore[arg-type]
+                load = float(row["load"])  # type: ignore[arg-type]
+                print(f"{size:7d} {backend:>8s} {n:7d} "
+                      + " ".join(f"{st.get(c, 0.0):8.3f}" for c in cols)
+                      + f" {total:7.3f} {float(row['peak_mb']):7.0f} {1e6 * total / n:8.2f}"  # type: ignore[arg-type]
+                      f" {load:8.4f} {total / load:6.0f}", flush=True)
+                rows.append({"target": size, **row})
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

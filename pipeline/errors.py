@@ -56,6 +56,11 @@ class MeshTooLarge(PipelineError):
     status = 413
 
 
+class DegenerateMesh(PipelineError):
+    code = "degenerate-mesh"
+    title = "Mesh is flat or encloses no volume"
+
+
 class DegenerateSilhouette(PipelineError):
     code = "degenerate-silhouette"
     title = "Silhouette is degenerate"
@@ -82,6 +87,7 @@ ERROR_CLASSES: tuple[type[PipelineError], ...] = (
     EmptyMesh,
     InvalidGeometry,
     MeshTooLarge,
+    DegenerateMesh,
     DegenerateSilhouette,
     DegenerateSkeleton,
     Canceled,

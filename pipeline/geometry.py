@@ -63,6 +63,20 @@ def segment_distance(points: F64, a: F64, b: F64) -> F64:
     return out
 
 
+FLAT_SHARE = 1e-3  # a body thinner than this share of its length is flat
+
+
+def thickness_share(points: F64) -> float:
+    """Extent along the least principal axis over the extent along the largest (0 when flat)."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(p) < 3:
+        return 0.0
+    x = p - p.mean(axis=0)
+    _, vecs = np.linalg.eigh(x.T @ x)
+    ext = np.ptp(x @ vecs, axis=0)
+    return float(ext[0] / ext[2]) if ext[2] > 0.0 else 0.0
+
+
 # ----------------------------------------------------------------------------- submesh
 
 
@@ -155,7 +169,7 @@ class RigSurface:
 
             tm.ray = ray_pyembree.RayMeshIntersector(tm)
         else:
-            tm.ray = GridRays(tm)
+            tm.ray = GridRays(tm)  # type: ignore[assignment]  # trimesh's intersector interface
         return RigSurface(mesh=tm, size=model_size(mesh.vertices), backend=backend)
 
     @property
@@ -197,7 +211,7 @@ class RigSurface:
         return np.asarray(contains_points(self.mesh.ray, np.asarray(points, np.float64)), bool)
 
 
-GRID_TRIANGLES_PER_CELL = 4.0  # target mean triangles per occupied grid cell
+GRID_TRIANGLES_PER_CELL = 1.0  # target mean triangles per occupied grid cell
 GRID_MAX_CELLS = 256  # cells along the longest axis at most
 GRID_STEP_BUDGET = 16_384  # ray steps (of one cell) traversed per batch: bounds memory
 GRID_PAIR_BUDGET = 1 << 18  # (ray, triangle) pairs tested per batch
@@ -218,6 +232,9 @@ class GridRays:
         v = np.asarray(mesh.vertices, np.float64)
         f = np.asarray(mesh.faces, np.int64)
         self._tri = v[f] if len(f) else np.zeros((0, 3, 3))
+        self._v0 = np.ascontiguousarray(self._tri[:, 0])
+        self._e1 = np.ascontiguousarray(self._tri[:, 1] - self._tri[:, 0])
+        self._e2 = np.ascontiguousarray(self._tri[:, 2] - self._tri[:, 0])
         used = self._tri.reshape(-1, 3)
         self._lo = used.min(axis=0) if len(used) else np.zeros(3)
         hi = used.max(axis=0) if len(used) else np.ones(3)
@@ -297,18 +314,7 @@ class GridRays:
     def _batch(self, idx: I64, origins: F64, dirs: F64, near: F64, far: F64, steps: I64
                ) -> tuple[I64, F64, I64]:
         """Hits of the rays ``idx``: candidate triangles from every cell along each path."""
-        s = steps[idx]
-        ray = np.repeat(idx, s)
-        k = np.arange(int(s.sum())) - np.repeat(np.cumsum(s) - s, s)
-        t0 = np.minimum(near[ray] + k * self._cell, far[ray])
-        t1 = np.minimum(t0 + self._cell, far[ray])
-        a = origins[ray] + t0[:, None] * dirs[ray]
-        b = origins[ray] + t1[:, None] * dirs[ray]
-        ca, cb = self._cells(np.minimum(a, b)), self._cells(np.maximum(a, b))
-        corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
-        cells = np.minimum(ca[:, None, :] + corners[None] * (cb - ca)[:, None, :], cb[:, None, :])
-        key = _sorted_unique(ray[:, None] * int(np.prod(self._res))
-                             + self._flat(cells.reshape(-1, 3)).reshape(-1, 8))
+        key = self._walk(idx, origins, dirs, near, far)
         n_cells = int(np.prod(self._res))
         cray, cell = key // n_cells, key % n_cells
         count = self._start[cell + 1] - self._start[cell]
@@ -332,22 +338,54 @@ class GridRays:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
         return np.concatenate(out_r), np.concatenate(out_t), np.concatenate(out_f)
 
+    def _walk(self, idx: I64, origins: F64, dirs: F64, near: F64, far: F64) -> I64:
+        """Sorted distinct keys ray * cells + cell of every cell each ray's path crosses
+        (3D DDA, Amanatides and Woo, all rays of the batch at once)."""
+        live = far[idx] >= near[idx]
+        ray = idx[live]
+        d = dirs[ray]
+        t_end = far[ray]
+        cell = self._cells(origins[ray] + near[ray][:, None] * d)
+        step = np.where(d > 0.0, 1, -1).astype(np.int64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            delta = np.where(d != 0.0, self._cell / np.abs(d), np.inf)
+            bound = self._lo + (cell + (step > 0)) * self._cell
+            t_next = np.where(d != 0.0, (bound - origins[ray]) / d, np.inf)
+        n_cells = int(np.prod(self._res))
+        keys: list[I64] = []
+        rows = np.arange(len(ray))
+        while len(ray):
+            keys.append(ray * n_cells + self._flat(cell))
+            axis = np.argmin(t_next, axis=1)
+            t_cur = t_next[rows, axis]
+            cell[rows, axis] += step[rows, axis]
+            t_next[rows, axis] += delta[rows, axis]
+            c = cell[rows, axis]
+            go = (t_cur <= t_end) & (c >= 0) & (c < self._res[axis])
+            ray, d, t_end, cell, step = ray[go], d[go], t_end[go], cell[go], step[go]
+            delta, t_next = delta[go], t_next[go]
+            rows = np.arange(len(ray))
+        if not keys:
+            return np.zeros(0, np.int64)
+        return _sorted_unique(np.concatenate(keys))
+
     def _intersect(self, o: F64, d: F64, f: I64) -> tuple[F64, BoolA]:
-        """Moller-Trumbore distance along each ray to its triangle, and whether it hits."""
-        tri = self._tri[f]
-        e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-        p = np.cross(d, e2)
-        det = np.einsum("ij,ij->i", e1, p)
-        ok = np.abs(det) > TINY
-        inv = 1.0 / np.where(ok, det, 1.0)
-        s = o - tri[:, 0]
-        u = np.einsum("ij,ij->i", s, p) * inv
-        q = np.cross(s, e1)
-        v = np.einsum("ij,ij->i", d, q) * inv
-        t = np.einsum("ij,ij->i", e2, q) * inv
+        """Moller-Trumbore distance along each ray to its triangle, and whether it hits
+        (edges inclusive; the barycentric u test runs first and culls most pairs)."""
         tol = 1e-12
-        ok &= (u >= -tol) & (v >= -tol) & (u + v <= 1.0 + tol)
-        return t, ok
+        v0, e1, e2 = self._v0[f], self._e1[f], self._e2[f]
+        p = _cross(d, e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        inv = 1.0 / np.where(np.abs(det) > TINY, det, np.inf)
+        s = o - v0
+        u = np.einsum("ij,ij->i", s, p) * inv
+        t = np.full(len(f), -1.0)
+        keep = np.flatnonzero((u >= -tol) & (u <= 1.0 + tol) & (inv != 0.0))
+        q = _cross(s[keep], e1[keep])
+        v = np.einsum("ij,ij->i", d[keep], q) * inv[keep]
+        hit = (v >= -tol) & (u[keep] + v <= 1.0 + tol)
+        t[keep[hit]] = np.einsum("ij,ij->i", e2[keep[hit]], q[hit]) * inv[keep[hit]]
+        return t, t > 0.0
 
     def _dedupe(self, ray: I64, t: F64) -> BoolA:
         """Keep one of hits closer than the tolerance on the same ray (a shared edge)."""
@@ -376,6 +414,15 @@ class GridRays:
         out = np.zeros(len(start), bool)
         out[ray] = True
         return out
+
+
+def _cross(a: F64, b: F64) -> F64:
+    """Row-wise cross products of (k, 3) arrays."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def _sorted_unique(a: I64) -> I64:

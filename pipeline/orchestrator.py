@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +21,7 @@ from autoragdoll.pipeline.export import documents, gltf, mjcf, ragdoll_json
 from autoragdoll.pipeline.geometry import RigSurface
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import Mesh, PipelineResult
-from autoragdoll.pipeline.timing import StageTimer
+from autoragdoll.pipeline.timing import ProgressHook, StageTimer
 
 # Stage names, in run order, and the row of the 2014 report's Table 1 each maps onto.
 STAGES: dict[str, str] = {
@@ -39,10 +38,6 @@ STAGES: dict[str, str] = {
     "export": "(not in Table 1)",
 }
 
-ProgressHook = Callable[[str, int, int], None]
-# Called from inside long stages with (stage, finished share of that stage in [0, 1]); it
-# may raise Canceled to stop the run at that check.
-StageProgressHook = Callable[[str, float], None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,14 +53,13 @@ def run_pipeline(
     options: PipelineOptions | None = None,
     *,
     progress: ProgressHook | None = None,
-    stage_progress: StageProgressHook | None = None,
 ) -> PipelineResult:
     """Run the whole pipeline on a mesh (or raw bytes) and return every result.
 
-    ``progress(stage, index, total)`` is called before each stage; raising
-    :class:`autoragdoll.pipeline.errors.Canceled` from it stops the run at that boundary.
-    ``stage_progress(stage, fraction)`` is called from within long stages (skinning) and
-    may raise it too, stopping the run within the stage.
+    ``progress(stage, index, total)`` is called before each stage, and
+    ``progress(stage, index, total, fraction)`` from within long stages (refinement,
+    skinning) with the finished share of the stage; raising
+    :class:`autoragdoll.pipeline.errors.Canceled` from it stops the run at that check.
     """
     opts = options or PipelineOptions()
     timer = StageTimer(progress, total=len(STAGES))
@@ -76,7 +70,6 @@ def run_pipeline(
             else mesh_io.load_mesh(source.data, file_type=source.file_type, options=opts),
             opts.unit_scale,
         )
-    surface = RigSurface.build(mesh)  # one ray index (BVH) shared by every ray-casting stage
     with timer.stage("projection"):
         proj = projection.run(mesh, options=opts)
     with timer.stage("silhouette"):
@@ -89,9 +82,11 @@ def run_pipeline(
         )
     if opts.lifting == "raycast":
         with timer.stage("refinement"):
+            surface = RigSurface.build(mesh)  # one ray index (BVH) for every ray-casting stage
             curve = refinement.raycast(mesh, proj, axis, surface)
     else:
         with timer.stage("refinement"):
+            surface = RigSurface.build(mesh)
             rough = refinement.slab_lift(mesh, proj, axis)
         with timer.stage("decomposition"):
             rough_parts = decomposition.run(mesh, rough)
@@ -101,9 +96,8 @@ def run_pipeline(
         decomp = decomposition.run(mesh, curve)
     with timer.stage("skeleton"):
         skel = skeleton.run(mesh, axis, curve, decomp, options=opts, surface=surface)
-    with timer.stage("skinning"):
-        skin = skinning.run(mesh, skel, options=opts, surface=surface,
-                            progress=_within("skinning", stage_progress))
+    with timer.stage("skinning") as report:
+        skin = skinning.run(mesh, skel, options=opts, surface=surface, progress=report)
     with timer.stage("ragdoll"):
         doll = ragdoll.run(mesh, skel, options=opts)
     with timer.stage("export"):
@@ -124,13 +118,6 @@ def run_pipeline(
         curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
         artifacts=artifacts, timings=timings, diagnostics=diagnostics,
     )
-
-
-def _within(stage: str, hook: StageProgressHook | None) -> Callable[[float], None] | None:
-    """The per-stage progress reporter handed to a long stage (None without a hook)."""
-    if hook is None:
-        return None
-    return lambda fraction: hook(stage, fraction)
 
 
 def _diagnostics(mesh: Any, proj: Any, tri: Any, axis: Any, curve: Any, skel: Any,

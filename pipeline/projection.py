@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from autoragdoll.pipeline.errors import EmptyMesh
+from autoragdoll.pipeline import geometry
+from autoragdoll.pipeline.errors import DegenerateMesh, EmptyMesh
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import Mesh, Projection, frozen_array
 
@@ -44,6 +45,7 @@ DIRECTION_CHUNK = 32  # directions rasterised per batch (bounds memory)
 def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
     """Project every vertex onto the plane of the largest-area view of the rigged part."""
     verts, faces = rigged_faces(mesh)
+    _refuse_degenerate(mesh, verts, faces)
     up = _unit(np.asarray(mesh.up, np.float64))
     tri = verts[faces]
     centres, weights = _centres(tri)
@@ -80,6 +82,22 @@ def rigged_faces(mesh: Mesh) -> tuple[F64, NDArray[np.int64]]:
         raise EmptyMesh(f"got {len(v)} vertices and {len(f)} faces", stage="projection")
     keep = np.asarray(mesh.rig_mask, bool)[f].all(axis=1)
     return v, (f[keep] if keep.any() else f)
+
+
+def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64]) -> None:
+    """Raise DegenerateMesh for a flat rigged part, or a closed one of no volume: it has no
+    body to rig, and its masses would be arbitrary."""
+    used = verts[np.unique(faces)]
+    share = geometry.thickness_share(used)
+    if share < geometry.FLAT_SHARE:
+        raise DegenerateMesh(
+            f"the mesh is flat: {share:.2g} of its length thick (at least "
+            f"{geometry.FLAT_SHARE:g} is needed for a body with volume)", stage="projection")
+    tri = verts[faces]
+    volume = abs(float(np.einsum("fk,fk->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum())) / 6
+    box = float(np.prod(np.ptp(used, axis=0)))
+    if mesh.watertight and volume <= geometry.FLAT_SHARE * box * geometry.FLAT_SHARE:
+        raise DegenerateMesh("the closed mesh encloses no volume", stage="projection")
 
 
 def _unit(x: F64) -> F64:

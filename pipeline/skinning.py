@@ -47,7 +47,6 @@ from autoragdoll.pipeline.geometry import (
     TINY,
     RigSurface,
     model_size,
-    segment_distances,
     submesh,
 )
 from autoragdoll.pipeline.options import PipelineOptions
@@ -262,7 +261,17 @@ def _aggregates(verts: F64, faces: I64, target: int) -> I64:
     lo = verts.min(axis=0)
     length = float(np.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=1).mean())
     cell = max(length * np.sqrt(n / max(target, 1)), TINY)
-    key = np.floor((verts - lo) / cell).astype(np.int64)
+    label = _cell_components(verts - lo, edges, cell)
+    count = int(label.max()) + 1
+    if count < 0.8 * target:  # aggregates scale as cell^-2 on a surface: one correction
+        label = _cell_components(verts - lo, edges, cell * np.sqrt(count / target))
+    return label
+
+
+def _cell_components(verts: F64, edges: I64, cell: float) -> I64:
+    """(n,) label: connected components of the edges whose two ends share a grid cell."""
+    n = len(verts)
+    key = np.floor(verts / cell).astype(np.int64)
     flat = (key[:, 0] * (key[:, 1].max() + 1) + key[:, 1]) * (key[:, 2].max() + 1) + key[:, 2]
     inner = edges[flat[edges[:, 0]] == flat[edges[:, 1]]]
     graph = sp.coo_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])), shape=(n, n))

@@ -6,23 +6,38 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+# progress(stage, index, total, fraction=0.0): before each stage with fraction 0, and from
+# within long stages with the finished share of the stage; it may raise to stop the run.
+ProgressHook = Callable[..., None]
+
 
 class StageTimer:
     """Collects wall-clock seconds per named stage, in run order."""
 
-    def __init__(self, on_stage: Callable[[str, int, int], None] | None = None, total: int = 0):
+    def __init__(self, on_stage: ProgressHook | None = None, total: int = 0):
         self.stages: dict[str, float] = {}
         self._on_stage = on_stage
         self._total = total
 
     @contextmanager
-    def stage(self, name: str) -> Iterator[None]:
-        """Time the block as stage ``name``; call the progress hook first (it may raise)."""
-        if self._on_stage is not None:
-            self._on_stage(name, len(self.stages), self._total)
+    def stage(self, name: str) -> Iterator[Callable[[float], None]]:
+        """Time the block as stage ``name``; call the progress hook first (it may raise).
+
+        Yields the stage's reporter: ``report(fraction)`` forwards the finished share of the
+        stage to the hook (a no-op without one).
+        """
+        index = len(self.stages) if name not in self.stages else list(self.stages).index(name)
+        hook = self._on_stage
+        if hook is not None:
+            hook(name, index, self._total)
+
+        def report(fraction: float) -> None:
+            if hook is not None:
+                hook(name, index, self._total, min(max(float(fraction), 0.0), 1.0))
+
         start = time.perf_counter()
         try:
-            yield
+            yield report
         finally:
             self.stages[name] = self.stages.get(name, 0.0) + time.perf_counter() - start
 

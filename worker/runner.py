@@ -143,8 +143,8 @@ def fail_unfinished(job_id: str, exc: BaseException, *, store: JobStore,
 def _progress_hook(job_id: str, token: str, store: JobStore, settings: Settings) -> Any:
     """Progress callback: record the stage; raise Canceled / Superseded at the boundary."""
 
-    def hook(stage: str, index: int, total: int) -> None:
-        if settings.test_stage_delay_s:
+    def hook(stage: str, index: int, total: int, fraction: float = 0.0) -> None:
+        if settings.test_stage_delay_s and not fraction:
             time.sleep(settings.test_stage_delay_s)
         changes = {"stage": stage, "stage_index": index, "stage_total": total}
         if store.update(job_id, expect={RUNNING}, token=token, changes=changes) is not None:

@@ -1,0 +1,205 @@
+"""Shared geometry: distances, sampling, the shared ray index on both backends, degenerate
+input, and progress from within a stage."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from autoragdoll.pipeline import geometry, samples, skinning
+from autoragdoll.pipeline.errors import Canceled, DegenerateMesh
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def figure() -> trimesh.Trimesh:
+    return samples.make("humanoid", segments=16).mesh
+
+
+def test_segment_distances_match_a_dense_search() -> None:
+    rng = np.random.default_rng(3)
+    pts, a, b = rng.normal(size=(50, 3)), rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
+    b[2] = a[2]  # a zero-length bone measures to its end
+    dist, closest = geometry.segment_distances(pts, a, b)
+    t = np.linspace(0.0, 1.0, 20001)
+    for s in range(7):
+        line = a[s] + t[:, None] * (b[s] - a[s])
+        brute = np.linalg.norm(pts[:, None] - line[None], axis=2).min(axis=1)
+        assert np.allclose(dist[:, s], brute, atol=1e-3)
+    assert np.allclose(dist[:, 2], np.linalg.norm(pts - a[2], axis=1))
+    assert np.allclose(np.linalg.norm(pts[:, None] - closest, axis=2), dist)
+    assert np.allclose(geometry.segment_distance(pts, a, b), dist)
+
+
+def test_surface_samples_are_seeded_area_uniform_and_on_their_faces(figure: trimesh.Trimesh) -> None:
+    v, f = np.asarray(figure.vertices), np.asarray(figure.faces, np.int64)
+    pts, face = geometry.sample_surface(v, f, 20_000, np.random.default_rng(5))
+    again, face2 = geometry.sample_surface(v, f, 20_000, np.random.default_rng(5))
+    assert np.array_equal(pts, again) and np.array_equal(face, face2)
+    tri = v[f[face]]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    assert np.abs(np.einsum("ij,ij->i", pts - tri[:, 0], normal)).max() < 1e-9
+    area = geometry.triangle_areas(v[f])
+    big = area > np.quantile(area, 0.5)  # the larger half of the faces holds its area's share
+    assert abs(big[face].mean() - area[big].sum() / area.sum()) < 0.02
+
+
+def _surfaces(figure: trimesh.Trimesh) -> tuple[geometry.RigSurface, geometry.RigSurface]:
+    pytest.importorskip("embreex")
+    from trimesh.ray import ray_pyembree
+
+    grid = trimesh.Trimesh(figure.vertices, figure.faces, process=False)
+    grid.ray = geometry.GridRays(grid)
+    fast = trimesh.Trimesh(figure.vertices, figure.faces, process=False)
+    fast.ray = ray_pyembree.RayMeshIntersector(fast)
+    size = geometry.model_size(figure.vertices)
+    return (geometry.RigSurface(grid, size, "grid"), geometry.RigSurface(fast, size, "embree"))
+
+
+def _segments(figure: trimesh.Trimesh, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(11)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    start = np.asarray(figure.vertices)[rng.integers(0, len(figure.vertices), n)] + 1e-4 * d
+    return start, d, rng.random(n) * 0.6
+
+
+def test_grid_backend_answers_as_embree(figure: trimesh.Trimesh) -> None:
+    grid, fast = _surfaces(figure)
+    rng = np.random.default_rng(2)
+    lo, hi = figure.bounds
+    pts = lo + rng.random((3000, 3)) * (hi - lo)
+    inside = fast.contains(pts)
+    assert 0.02 < inside.mean() < 0.5
+    assert np.array_equal(grid.contains(pts), inside)
+    start, d, reach = _segments(figure, 4000)
+    blocked = fast.occluded(start, d, reach)
+    assert 0.2 < blocked.mean() < 0.9
+    assert (grid.occluded(start, d, reach) != blocked).mean() < 0.002  # float32 Embree edges
+    origins = np.c_[rng.uniform(lo[0], hi[0], 300), rng.uniform(lo[1], hi[1], 300),
+                    np.full(300, lo[2] - 1.0)]
+    up = np.tile([0.0, 0.0, 1.0], (300, 1))
+    counts = [np.bincount(s.all_hits(origins, up)[0], minlength=300) for s in (grid, fast)]
+    assert (counts[0] != counts[1]).mean() < 0.01 and counts[1].sum() > 100
+    ray_g, hit_g = grid.first_hits(origins, up)
+    ray_f, hit_f = fast.first_hits(origins, up)
+    common, ig, jf = np.intersect1d(ray_g, ray_f, return_indices=True)
+    assert len(common) >= 0.99 * len(ray_f)
+    assert np.abs(hit_g[ig] - hit_f[jf]).max() < 1e-4
+
+
+def test_grid_answers_do_not_depend_on_batch_size(figure: trimesh.Trimesh,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    grid = geometry.GridRays(trimesh.Trimesh(figure.vertices, figure.faces, process=False))
+    start, d, reach = _segments(figure, 1500)
+    whole = grid.occluded(start, d, reach)
+    hits = grid.intersects_location(start, d, multiple_hits=True)
+    monkeypatch.setattr(geometry, "GRID_STEP_BUDGET", 37)
+    monkeypatch.setattr(geometry, "GRID_PAIR_BUDGET", 101)
+    assert np.array_equal(grid.occluded(start, d, reach), whole)
+    small = grid.intersects_location(start, d, multiple_hits=True)
+    assert all(np.array_equal(x, y) for x, y in zip(hits, small, strict=True))
+
+
+def test_nearest_first_visibility_gives_the_full_tests_heat(figure: trimesh.Trimesh) -> None:
+    _, fast = _surfaces(figure)
+    v = np.asarray(figure.vertices)
+    rng = np.random.default_rng(4)
+    a = v.mean(axis=0) + rng.normal(scale=0.2, size=(9, 3))
+    b = a + rng.normal(scale=0.3, size=(9, 3))
+    ids, dist, near = skinning._nearest_bones(v, a, b, 4)
+    eps, dmin = 1e-4, 1e-5
+    full = skinning._visible(fast, np.repeat(v, 4, axis=0), near.reshape(-1, 3), eps).reshape(-1, 4)
+    lazy = skinning._visibility(fast, v, dist, near, eps, dmin)
+    driver = np.arange(9) % 5
+    for x, y in zip(skinning._heat_sources(dist, ids, full, driver, 5, dmin),
+                    skinning._heat_sources(dist, ids, lazy, driver, 5, dmin), strict=True):
+        assert np.array_equal(x, y)
+    assert full.any(axis=1).tolist() == lazy.any(axis=1).tolist()
+
+
+def test_pipeline_without_embree_warns_once_and_rigs_alike(tmp_path: Path) -> None:
+    """A child process whose ``import embreex`` fails runs the grid backend end to end."""
+    pytest.importorskip("embreex")
+    sample = samples.make("humanoid", segments=14).mesh
+    path = tmp_path / "h.glb"
+    path.write_bytes(sample.export(file_type="glb"))
+    code = (
+        "import sys, json; sys.modules['embreex'] = None\n"
+        "import logging; logging.basicConfig(level=logging.WARNING)\n"
+        "from pathlib import Path\n"
+        "from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline\n"
+        "from autoragdoll.pipeline.options import PipelineOptions\n"
+        f"data = Path({str(path)!r}).read_bytes()\n"
+        "r = run_pipeline(MeshSource(data, 'glb'), PipelineOptions())\n"
+        "r = run_pipeline(MeshSource(data, 'glb'), PipelineOptions())\n"
+        "print(json.dumps({'pos': r.skeleton.positions.tolist(), 'w': r.skin.weights.tolist(),"
+        " 'j': r.skin.joints.tolist()}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True, timeout=300)
+    assert out.stderr.count("embreex is not installed") == 1, out.stderr
+    slow = json.loads(out.stdout.strip().splitlines()[-1])
+    fast = run_pipeline(MeshSource(path.read_bytes(), "glb"), PipelineOptions())
+    assert np.allclose(slow["pos"], fast.skeleton.positions, atol=1e-6)
+    same = np.all(np.asarray(slow["j"]) == fast.skin.joints, axis=1)
+    assert same.mean() > 0.99
+    assert np.abs(np.asarray(slow["w"])[same] - fast.skin.weights[same]).max() < 0.05
+
+
+def _ply(m: trimesh.Trimesh) -> MeshSource:
+    return MeshSource(m.export(file_type="ply"), "ply")
+
+
+@pytest.mark.parametrize("name", ["triangle", "plane", "flat_figure"])
+def test_flat_meshes_fail_with_degenerate_mesh_and_no_runtime_warning(name: str) -> None:
+    if name == "triangle":
+        m = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    elif name == "plane":
+        m = trimesh.creation.box().slice_plane([0, 0, 0.5], [0, 0, -1], cap=False)
+        m = trimesh.Trimesh(m.vertices, m.faces[np.abs(m.face_normals[:, 2]) > 0.99])
+    else:
+        m = samples.make("humanoid", segments=10).mesh.copy()
+        m.vertices[:, 2] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(DegenerateMesh) as err:
+            run_pipeline(_ply(m), PipelineOptions())
+    assert err.value.code == "degenerate-mesh" and err.value.stage == "projection"
+
+
+def test_a_thin_but_solid_board_is_rigged() -> None:
+    board = trimesh.creation.box(extents=[0.3, 1.8, 0.01])  # 0.56% of its length thick
+    result = run_pipeline(_ply(board), PipelineOptions())
+    assert len(result.skeleton.names) >= 2
+
+
+def test_long_stages_report_fractions_and_can_be_stopped_inside() -> None:
+    calls: list[tuple] = []
+    source = _ply(samples.make("humanoid", segments=12).mesh)
+    run_pipeline(source, PipelineOptions(), progress=lambda *a: calls.append(a))
+    inside = [c[3] for c in calls if len(c) == 4 and c[0] == "skinning"]
+    assert len(inside) >= 3 and inside == sorted(inside) and inside[-1] == 1.0
+    assert all(0.0 <= f <= 1.0 for f in inside)
+    boundary = [c for c in calls if len(c) == 3]
+    assert [c[1] for c in boundary] == sorted(c[1] for c in boundary)
+
+    def stop(stage: str, index: int, total: int, fraction: float = 0.0) -> None:
+        if stage == "skinning" and fraction > 0.0:
+            raise Canceled("stop", stage=stage)
+
+    with pytest.raises(Canceled):
+        run_pipeline(source, PipelineOptions(), progress=stop)
