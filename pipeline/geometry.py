@@ -55,6 +55,15 @@ def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
     return np.linalg.norm(points[:, None, :] - closest, axis=2), closest
 
 
+def paired_segment_distance(points: F64, a: F64, b: F64) -> F64:
+    """(p, w) distances from each point (p, 3) to its own w segments a-b (p, w, 3)."""
+    ab = b - a
+    rel = points[:, None, :] - a
+    t = np.clip((rel * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=2), TINY), 0.0, 1.0)
+    out: F64 = np.linalg.norm(rel - t[..., None] * ab, axis=2)
+    return out
+
+
 def segment_distance(points: F64, a: F64, b: F64) -> F64:
     """(p, s) distances from points (p, 3) to segments a-b (s, 3), in blocks of points."""
     out = np.empty((len(points), len(a)), np.float64)
@@ -94,6 +103,18 @@ def submesh(faces: I64, keep: BoolA) -> tuple[I64, I64]:
     remap[kept] = np.arange(len(kept))
     sub = faces[keep[faces].all(axis=1)]
     return remap[sub], kept
+
+
+def is_watertight(n: int, faces: I64) -> bool:
+    """Every undirected edge of ``faces`` (over ``n`` vertices) is shared by exactly two faces."""
+    if len(faces) == 0:
+        return False
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    keys = np.sort(edges[:, 0] * np.int64(n) + edges[:, 1])
+    if len(keys) % 2:
+        return False
+    first, second = keys[0::2], keys[1::2]
+    return bool(np.all(first == second) and np.all(second[:-1] != first[1:]))
 
 
 def triangle_areas(tri: F64) -> F64:

@@ -44,6 +44,7 @@ from autoragdoll.pipeline.errors import (
     UnreadableMesh,
     UnsupportedFormat,
 )
+from autoragdoll.pipeline.geometry import is_watertight
 from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
 from autoragdoll.pipeline.results import Mesh, frozen_array
 
@@ -344,7 +345,7 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
         rig_mask=frozen_array(rig_mask, np.bool_),
         up=frozen_array(_up_vector(options.up_axis, fmt, verts[rig_mask]), np.float64),
         source_format=fmt,
-        watertight=_is_watertight(len(verts), faces),
+        watertight=is_watertight(len(verts), faces),
     )
 
 
@@ -419,16 +420,6 @@ def _vertex_normals(
     out = face_unit[some_face]
     out[ok] = summed[ok] / length[ok]
     return out
-
-
-def _is_watertight(n: int, faces: NDArray[np.int64]) -> bool:
-    """Every undirected edge is shared by exactly two faces."""
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    keys = np.sort(edges[:, 0] * np.int64(n) + edges[:, 1])
-    if len(keys) % 2:
-        return False
-    first, second = keys[0::2], keys[1::2]
-    return bool(np.all(first == second) and np.all(second[:-1] != first[1:]))
 
 
 def _check_limits(n_verts: int, n_faces: int, options: PipelineOptions) -> None:

@@ -80,8 +80,8 @@ def rigged_faces(mesh: Mesh) -> tuple[F64, NDArray[np.int64]]:
     f = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
     if len(f) == 0 or len(v) == 0:
         raise EmptyMesh(f"got {len(v)} vertices and {len(f)} faces", stage="projection")
-    keep = np.asarray(mesh.rig_mask, bool)[f].all(axis=1)
-    return v, (f[keep] if keep.any() else f)
+    rigged = geometry.rigged_faces(mesh)
+    return v, (rigged if len(rigged) else f)
 
 
 def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64]) -> None:
@@ -140,29 +140,16 @@ def used_vertices(faces: NDArray[np.int64], n: int) -> NDArray[np.int64]:
 def surface_samples(verts: F64, faces: NDArray[np.int64], count: int,
                     rng: np.random.Generator) -> F64:
     """(count, 3) area-uniform random points on the faces of the (n, 3) ``verts``."""
-    tri = verts[faces]
-    return _sample_triangles(tri, _areas(tri), count, rng)
+    return geometry.sample_surface(verts, faces, count, rng)[0]
 
 
 def _sample_triangles(tri: F64, areas: F64, count: int, rng: np.random.Generator) -> F64:
-    cdf = np.cumsum(areas)
-    idx = np.minimum(np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right"), len(tri) - 1)
-    r1, r2 = rng.random((2, count))
-    flip = r1 + r2 > 1.0
-    r1, r2 = np.where(flip, 1.0 - r1, r1), np.where(flip, 1.0 - r2, r2)
-    t = tri[idx]
-    out: F64 = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
-    return out
+    return geometry.sample_triangles(tri, areas, count, rng)[0]
 
 
 def _areas(tri: F64) -> F64:
     """Areas (m,) of triangles (m, 3, 3)."""
-    a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    out: F64 = 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
-    return out
+    return geometry.triangle_areas(tri)
 
 
 def _diameter(points: F64) -> float:

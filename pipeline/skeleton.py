@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.geometry import RigSurface, segment_distance
+from autoragdoll.pipeline.geometry import RigSurface, is_watertight, segment_distance
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     F64,
@@ -422,7 +422,7 @@ def _pull_inside(surface: RigSurface, positions: F64) -> F64:
     """Move joints that lie outside a closed surface to the middle of the body beneath
     their nearest surface point (a smoothed axis can cut a corner of a thin limb)."""
     rig = surface.mesh
-    if surface.empty or not rig.is_watertight:
+    if surface.empty or not is_watertight(len(rig.vertices), np.asarray(rig.faces, np.int64)):
         return positions
     out = ~surface.contains(positions)
     if not out.any():

@@ -61,10 +61,11 @@ TIE_RTOL = 1e-3  # bones this close (relatively) to the nearest visible one shar
 MIN_DISTANCE_REL = 1e-4  # floor of d(v), relative to the bounding-box diagonal
 AREA_FLOOR_REL = 1e-6  # floor of a vertex area, relative to the mean vertex area
 MIN_WEIGHT = 1e-3  # weights below this are dropped before renormalising
-EXACT_MAX_VERTICES = 30_000  # rigged vertices solved exactly; more use the two-level solve
-COARSE_VERTICES = 12_000  # aggregates the two-level solve aims at
+EXACT_MAX_VERTICES = 250_000  # rigged vertices solved exactly; more use the two-level solve
+COARSE_VERTICES = 20_000  # aggregates the two-level solve aims at
 JACOBI_OMEGA = 2.0 / 3.0  # damping of the prolongation smoother and the Jacobi steps
 SMOOTH_STEPS = 2  # Jacobi steps on the full system after the coarse solve
+PROLONG_STEPS = 2  # Jacobi smoothings of the piecewise-constant prolongation
 
 
 def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
@@ -287,7 +288,9 @@ def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, faces: I64,
     n, c = len(verts), int(label.max()) + 1
     tentative = sp.csr_matrix((np.ones(n), (np.arange(n), label)), shape=(n, c))
     inv_diag = 1.0 / np.maximum(a.diagonal(), TINY)
-    prolong = (tentative - JACOBI_OMEGA * sp.diags(inv_diag) @ (a @ tentative)).tocsr()
+    prolong = tentative.tocsr()
+    for _ in range(PROLONG_STEPS):
+        prolong = (prolong - JACOBI_OMEGA * sp.diags(inv_diag) @ (a @ prolong)).tocsr()
     coarse = (prolong.T @ a @ prolong).tocsc()
     report(0.7)
     x = prolong @ _solve_exact(coarse, prolong.T @ rhs)

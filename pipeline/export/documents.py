@@ -24,6 +24,8 @@ def _plain(x: Any) -> Any:
     if isinstance(x, (list, tuple)):
         return [_plain(v) for v in x]
     if isinstance(x, np.ndarray):
+        if x.dtype.kind in "iub":  # exact already: skip the per-element walk
+            return x.tolist()
         return _plain(x.tolist())
     if isinstance(x, (bool, np.bool_)):
         return bool(x)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from autoragdoll.pipeline import geometry
 from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
 
@@ -102,15 +103,10 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
     tri = verts[faces]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = geometry.triangle_areas(tri)
     if len(faces) == 0 or float(area.sum()) <= EPS:
         return verts[rigged], owner[rigged]
-    face = rng.choice(len(faces), size=FIT_SURFACE_SAMPLES, p=area / area.sum())
-    w = rng.random((FIT_SURFACE_SAMPLES, 2))
-    flip = w.sum(axis=1) > 1.0
-    w[flip] = 1.0 - w[flip]
-    bary = np.column_stack([1.0 - w.sum(axis=1), w])
-    samples = np.einsum("sk,skd->sd", bary, tri[face])
+    samples, face = geometry.sample_triangles(tri, area, FIT_SURFACE_SAMPLES, rng)
     cand = owner[faces[face]]
     dist = np.stack([bone_distance(samples, cand[:, k], skel) for k in range(3)], axis=1)
     label = cand[np.arange(len(cand)), np.argmin(dist, axis=1)]
@@ -131,11 +127,8 @@ def bone_distance(points: F64, joint: I64, skel: Skeleton) -> F64:
     width = max(1, max(len(k) for k in kids))
     ends = np.array([[pos[k[i % len(k)]] if len(k) else pos[j] for i in range(width)]
                      for j, k in enumerate(kids)])
-    a = pos[joint][:, None, :]
-    ab = ends[joint] - a
-    t = np.clip(((points[:, None, :] - a) * ab).sum(2) / np.maximum((ab * ab).sum(2), EPS), 0, 1)
-    d = np.linalg.norm(points[:, None, :] - (a + t[..., None] * ab), axis=2)
-    return d.min(axis=1)
+    a = np.broadcast_to(pos[joint][:, None, :], (len(joint), width, 3))
+    return geometry.paired_segment_distance(points, a, ends[joint]).min(axis=1)
 
 
 def segments(owner: I64) -> tuple[list[int], list[I64]]:

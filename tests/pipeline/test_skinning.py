@@ -203,3 +203,17 @@ def test_deterministic_and_single_joint() -> None:
     one = skinning.run(mesh, lone, options=OPTIONS)
     np.testing.assert_array_equal(one.weights[:, 0], 1.0)
     np.testing.assert_array_equal(one.joints, 0)
+
+
+def test_two_level_solve_stays_close_to_the_exact_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Large bodies use the aggregated solve: its weights stay near the exact solve's."""
+    sample = samples.make("humanoid", segments=40)
+    mesh, skel = samples.to_mesh(sample), samples.true_skeleton(sample)
+    exact = _dense(skinning.run(mesh, skel, options=OPTIONS), len(skel.names))
+    monkeypatch.setattr(skinning, "EXACT_MAX_VERTICES", 1000)
+    monkeypatch.setattr(skinning, "COARSE_VERTICES", len(mesh.vertices) // 6)
+    approx = _dense(skinning.run(mesh, skel, options=OPTIONS), len(skel.names))
+    moved = 0.5 * np.abs(approx - exact).sum(axis=1)  # weight share that changed joint
+    assert moved.mean() < 0.03 and np.quantile(moved, 0.99) < 0.15
+    assert np.allclose(approx.sum(axis=1), 1.0)
+    assert (approx.argmax(axis=1) == exact.argmax(axis=1)).mean() > 0.97
