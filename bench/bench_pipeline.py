@@ -3,9 +3,11 @@
 Run from the repository root: ``python -m bench.bench_pipeline``. For each size (about 1k,
 10k, 50k, 200k and 500k vertices of the procedural humanoid, written as GLB) and each ray
 backend it runs ``run_pipeline`` on the file's bytes in a fresh child process pinned to one
-core (one BLAS thread), and prints one row: every stage's seconds, the total, the child's
+core (one BLAS thread), after one warm-up run on a tiny mesh (imports and first calls are
+not counted), and prints one row: every stage's seconds, the total, the child's
 peak RSS, microseconds per vertex, the time trimesh takes just to load the same file, and
-the ratio of the two (the figure that holds across machines).
+the ratio of the two (the figure that holds across machines). With ``--cpu`` every time is
+the process's CPU seconds instead of wall seconds (for a machine shared with other work).
 
 ``embree`` is the default install's fast path; ``fallback`` runs the same child with
 ``embreex`` hidden (its import fails), so the numpy grid backend is what really runs.
@@ -44,7 +46,7 @@ def _make_mesh(target: int, figure: str, folder: Path) -> tuple[Path, int]:
     return path, best[0]
 
 
-def _child(path: str, backend: str) -> None:
+def _child(path: str, backend: str, cpu: bool) -> None:
     """Run the pipeline once on ``path`` and print one JSON line of measurements."""
     if backend == "fallback":
         sys.modules["embreex"] = None  # type: ignore[assignment]  # import embreex now fails
@@ -52,31 +54,38 @@ def _child(path: str, backend: str) -> None:
 
     import trimesh
 
-    from autoragdoll.pipeline import geometry
+    from autoragdoll.pipeline import geometry, samples
     from autoragdoll.pipeline.options import PipelineOptions
     from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+    from autoragdoll.pipeline.timing import StageTimer
 
+    if cpu:
+        StageTimer.clock = time.process_time  # type: ignore[method-assign]
+    tiny = samples.make("humanoid", segments=6).mesh.export(file_type="glb")
+    run_pipeline(MeshSource(tiny, "glb"), PipelineOptions())  # imports and first calls
     data = Path(path).read_bytes()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = run_pipeline(MeshSource(data, "glb"), PipelineOptions())
-    wall = time.perf_counter() - t0
+    wall, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     load = float("inf")
+    clock = time.process_time if cpu else time.perf_counter
     for _ in range(3):
-        t = time.perf_counter()
+        t = clock()
         trimesh.load(path, force="mesh", process=False)
-        load = min(load, time.perf_counter() - t)
+        load = min(load, clock() - t)
     print(json.dumps({
         "backend": "embree" if geometry.embree_available() else "fallback",
         "vertices": len(res.mesh.vertices), "stages": res.timings["stages"],
-        "total": res.timings["total"], "wall": wall, "peak_mb": peak_kb / 1024.0, "load": load,
+        "total": res.timings["total"], "wall": wall, "cpu": cpu_s, "peak_mb": peak_kb / 1024.0, "load": load,
     }))
 
 
-def _run_child(path: Path, backend: str) -> dict[str, object]:
+def _run_child(path: Path, backend: str, cpu: bool) -> dict[str, object]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
            "MKL_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "bench.bench_pipeline", "--child", str(path), backend]
+    cmd = [sys.executable, "-m", "bench.bench_pipeline", "--child", str(path), backend,
+           *(["--cpu"] if cpu else [])]
     if hasattr(os, "sched_getaffinity"):
         core = min(os.sched_getaffinity(0))
         cmd = ["taskset", "-c", str(core), *cmd] if _has_taskset() else cmd
@@ -102,10 +111,12 @@ def main() -> None:
     ap.add_argument("--backends", default=",".join(BACKENDS), help="embree,fallback")
     ap.add_argument("--figure", default="humanoid")
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
+    ap.add_argument("--cpu", action="store_true",
+                    help="time stages in process CPU seconds (a machine shared with other work)")
     ap.add_argument("--child", nargs=2, metavar=("GLB", "BACKEND"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        _child(*args.child)
+        _child(*args.child, cpu=args.cpu)
         return
     from autoragdoll.pipeline.orchestrator import STAGES
 
@@ -123,7 +134,7 @@ def main() -> None:
         for size in (int(s) for s in args.sizes.split(",")):
             path, _ = _make_mesh(size, args.figure, Path(tmp))
             for backend in args.backends.split(","):
-                row = _run_child(path, backend)
+                row = _run_child(path, backend, args.cpu)
                 st: dict[str, float] = row["stages"]  # type: ignore[assignment]
                 n, total = int(row["vertices"]), float(row["total"])  # type: ignore[arg-type]
                 load = float(row["load"])  # type: ignore[arg-type]

@@ -187,8 +187,9 @@ class _Raster:
         ix = self._index(self.centred @ a.T)
         iy = self._index(self.centred @ b.T)
         flat = (ix * n + iy + np.arange(len(dirs))[None, :] * n * n).ravel()
-        occupied = np.bincount(flat, minlength=len(dirs) * n * n).reshape(len(dirs), -1) > 0
-        result: F64 = occupied.sum(axis=1) * self.cell**2
+        occupied = np.zeros(len(dirs) * n * n, bool)
+        occupied[flat] = True
+        result: F64 = occupied.reshape(len(dirs), -1).sum(axis=1) * self.cell**2
         return result
 
     def _index(self, coord: F64) -> NDArray[np.int64]:

@@ -12,7 +12,13 @@ ProgressHook = Callable[..., None]
 
 
 class StageTimer:
-    """Collects wall-clock seconds per named stage, in run order."""
+    """Collects wall-clock seconds per named stage, in run order.
+
+    ``clock`` is the time source (a benchmark on a shared machine may set it to
+    ``time.process_time`` to count the process's own CPU seconds instead).
+    """
+
+    clock: Callable[[], float] = time.perf_counter
 
     def __init__(self, on_stage: ProgressHook | None = None, total: int = 0):
         self.stages: dict[str, float] = {}
@@ -35,11 +41,12 @@ class StageTimer:
             if hook is not None:
                 hook(name, index, self._total, min(max(float(fraction), 0.0), 1.0))
 
-        start = time.perf_counter()
+        clock = type(self).clock
+        start = clock()
         try:
             yield report
         finally:
-            self.stages[name] = self.stages.get(name, 0.0) + time.perf_counter() - start
+            self.stages[name] = self.stages.get(name, 0.0) + clock() - start
 
     @property
     def total(self) -> float:
