@@ -58,9 +58,9 @@ def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
 def paired_segment_distance(points: F64, a: F64, b: F64) -> F64:
     """(p, w) distances from each point (p, 3) to its own w segments a-b (p, w, 3)."""
     ab = b - a
-    rel = points[:, None, :] - a
-    t = np.clip((rel * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=2), TINY), 0.0, 1.0)
-    out: F64 = np.linalg.norm(rel - t[..., None] * ab, axis=2)
+    p = points[:, None, :]
+    t = np.clip(((p - a) * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=2), TINY), 0.0, 1.0)
+    out: F64 = np.linalg.norm(p - (a + t[..., None] * ab), axis=2)
     return out
 
 

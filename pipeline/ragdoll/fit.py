@@ -103,10 +103,17 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
     tri = verts[faces]
-    area = geometry.triangle_areas(tri)
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     if len(faces) == 0 or float(area.sum()) <= EPS:
         return verts[rigged], owner[rigged]
-    samples, face = geometry.sample_triangles(tri, area, FIT_SURFACE_SAMPLES, rng)
+    # Its own draw order (faces by rng.choice, then barycentrics): the fitted bodies, and the
+    # physics checks tuned on them, depend on this stream.
+    face = rng.choice(len(faces), size=FIT_SURFACE_SAMPLES, p=area / area.sum())
+    w = rng.random((FIT_SURFACE_SAMPLES, 2))
+    flip = w.sum(axis=1) > 1.0
+    w[flip] = 1.0 - w[flip]
+    bary = np.column_stack([1.0 - w.sum(axis=1), w])
+    samples = np.einsum("sk,skd->sd", bary, tri[face])
     cand = owner[faces[face]]
     dist = np.stack([bone_distance(samples, cand[:, k], skel) for k in range(3)], axis=1)
     label = cand[np.arange(len(cand)), np.argmin(dist, axis=1)]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from autoragdoll.pipeline import samples, skinning
+from autoragdoll.pipeline import geometry, samples, skinning
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import Mesh, Skeleton, SkinWeights, frozen_array
 
@@ -137,8 +137,8 @@ def test_bone_seen_only_through_the_gap_gives_no_weight() -> None:
                      len(tm.vertices))
     dense = _dense(skinning.run(mesh, skel, options=OPTIONS), 5)
     v = mesh.vertices
-    d_left, _ = skinning.segment_distances(v, skel.positions[[1]], skel.positions[[2]])
-    d_right, _ = skinning.segment_distances(v, skel.positions[[3]], skel.positions[[4]])
+    d_left, _ = geometry.segment_distances(v, skel.positions[[1]], skel.positions[[2]])
+    d_right, _ = geometry.segment_distances(v, skel.positions[[3]], skel.positions[[4]])
     fooled = (v[:, 0] < -0.01) & (v[:, 1] > 0.25) & (d_right[:, 0] < d_left[:, 0])
     assert fooled.sum() > 50, "many left-prong vertices are nearer the right bone"
     assert dense[fooled][:, 3].max() < 0.1
