@@ -10,7 +10,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import compile_path
 
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.service.api.schemas import Problem
@@ -47,16 +47,22 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 
 
 def allowed_methods(request: Request) -> list[str]:
-    """Every method some route serves at the request's path (one path can have several
-    routes, e.g. GET and DELETE /v1/jobs/{id}, and Starlette names only the first's)."""
-    methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches({**request.scope, "method": "GET"})
-        if match != Match.NONE:
-            methods |= set(getattr(route, "methods", None) or ())
-    if "GET" in methods:
-        methods.add("HEAD")
-    return sorted(methods)
+    """Every method the API serves at the request's path, from its OpenAPI document (one
+    path can have several routes, e.g. GET and DELETE /v1/jobs/{id}, and the router's own
+    405 names only the first's)."""
+    table = getattr(request.app.state, "allowed_methods", None)
+    if table is None:
+        table = []
+        for path, operations in request.app.openapi()["paths"].items():
+            methods = {m.upper() for m in operations}
+            if "GET" in methods:
+                methods.add("HEAD")
+            table.append((compile_path(path)[0], sorted(methods)))
+        request.app.state.allowed_methods = table
+    for regex, methods in table:
+        if regex.match(request.url.path):
+            return list(methods)
+    return []
 
 
 def install(app: FastAPI) -> None:

@@ -249,3 +249,20 @@ def test_non_pipeline_failures_name_a_real_stage() -> None:
     assert error_record(RuntimeError("boom"), stage="load-input")["stage"] == "load-input"
     assert error_record(RuntimeError("boom"))["stage"] == SERVICE_STAGE != "unknown"
     assert service_error("queue-unavailable", "down", stage="enqueue")["stage"] == "enqueue"
+
+
+def test_openapi_findings_are_fixed(api: TestClient) -> None:
+    """What schemathesis found on the old document: empty cursor, options "null", the Allow
+    header of a 405, and undocumented 413/500 answers."""
+    assert api.get("/v1/jobs", params={"cursor": ""}).status_code == 200
+    r = api.post("/v1/jobs", files={"file": ("a.obj", OBJ)}, data={"options": "null"})
+    assert r.status_code == 202 and r.json()["options"]["shape"]
+    job_id = r.json()["id"]
+    r = api.put(f"/v1/jobs/{job_id}")
+    assert r.status_code == 405
+    assert {m.strip() for m in r.headers["allow"].split(",")} >= {"GET", "DELETE", "HEAD"}
+    assert "POST" in api.put("/v1/jobs").headers["allow"]
+    spec = json.loads(SPEC_PATH.read_text())
+    art = spec["paths"]["/v1/jobs/{job_id}/artifacts/{name}"]["get"]["responses"]
+    assert {"413", "500", "401", "429"} <= set(art)
+    assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
