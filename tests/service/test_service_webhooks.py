@@ -137,6 +137,13 @@ def test_one_verified_delivery_per_final_state(stack: dict[str, Any]) -> None:
     job = http.get(f"/v1/jobs/{ok}").json()
     assert [(d["attempt"], d["delivered"], d["status_code"]) for d in job["webhook_deliveries"]] == [
         (1, True, 204)]
+    # the worker's audit lines: running and succeeded, with the submitter's key id
+    key_id = stack["key"].split("_")[1]
+    audit = [json.loads(line[line.index("{"):]) for line in stack["worker"].log().splitlines()
+             if '"audit": "job.state"' in line]
+    assert [(a["from"], a["to"]) for a in audit if a["job"] == ok] == [
+        ("queued", "running"), ("running", "succeeded")]
+    assert all(a["key_id"] == key_id and a["tenant"] == "studio" for a in audit if a["job"] == ok)
     forged = dict(rx.at("/ok/succeeded")[0], body=rx.at("/ok/succeeded")[0]["body"] + b" ")
     with pytest.raises(Exception, match="signature"):
         _verified(secret, forged)
