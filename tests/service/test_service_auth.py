@@ -131,6 +131,18 @@ def test_tenant_probe_walks_every_path_of_the_openapi_document(tenants: dict[str
                 assert job_id not in r.text or "no job with id" in r.json()["detail"]
                 probed += 1
     assert probed >= 6  # GET job, DELETE job, GET artifact, each on two jobs (+ any others)
+    # every parameterless GET under /v1/ (the list, event streams, ...) shows b none of a's
+    listed = 0
+    for path, operations in spec["paths"].items():
+        if not path.startswith("/v1/") or "{" in path or "get" not in operations:
+            continue
+        names = {p["name"] for p in operations["get"].get("parameters", [])}
+        params = {"max_s": "1"} if "max_s" in names else {}
+        r = client.get(path, params=params, headers=h["b"])
+        assert r.status_code == 200, (path, r.status_code)
+        assert done not in r.text and pending not in r.text, path
+        listed += 1
+    assert listed >= 1
     for job_id in (done, pending):
         assert client.get(f"/v1/jobs/{job_id}", headers=h["a"]).status_code == 200
         assert client.get(f"/v1/jobs/{job_id}", headers=h["admin"]).status_code == 200
