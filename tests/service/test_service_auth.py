@@ -278,3 +278,18 @@ def test_openapi_findings_are_fixed(api: TestClient) -> None:
     art = spec["paths"]["/v1/jobs/{job_id}/artifacts/{name}"]["get"]["responses"]
     assert {"413", "500", "401", "429"} <= set(art)
     assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+
+
+def test_serve_on_a_public_address_without_keys_exits_with_the_reason(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from service_stack import code_snapshot, env_of
+
+    done = subprocess.run(
+        [sys.executable, "-m", "autoragdoll.service.serve", "serve", "--host", "0.0.0.0",
+         "--port", "0", "--data-dir", str(tmp_path / "data")],
+        cwd=code_snapshot(), env=env_of({}), capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0
+    assert "refusing to start" in done.stderr and "keys create" in done.stderr
+    assert "0.0.0.0" in done.stderr
