@@ -149,14 +149,15 @@ def post(url: str, body: bytes, headers: dict[str, str], *, settings: Settings
     host_header = parts.netloc.rpartition("@")[2]
     extensions = {"sni_hostname": parts.hostname} if parts.scheme == "https" else {}
     try:
-        with httpx.Client(timeout=settings.webhook_timeout_s, follow_redirects=False) as client:
-            r = client.post(target, content=body, headers={**headers, "host": host_header},
-                            extensions=extensions)
+        with httpx.Client(timeout=settings.webhook_timeout_s, follow_redirects=False) as client, \
+                client.stream("POST", target, content=body, extensions=extensions,
+                              headers={**headers, "host": host_header}) as r:
+            code = r.status_code  # the answer's body is never read: a receiver cannot stall us
     except httpx.HTTPError as exc:
         return None, f"{type(exc).__name__}: {exc}"[:MAX_ERROR_CHARS]
-    if 200 <= r.status_code < 300:
-        return r.status_code, None
-    return r.status_code, f"receiver answered {r.status_code}"
+    if 200 <= code < 300:
+        return code, None
+    return code, f"receiver answered {code}"
 
 
 def deliver_pending(job_id: str, attempt: int, *, store: JobStore, access: AccessStore,
