@@ -13,6 +13,7 @@ import base64
 import hashlib
 import hmac
 import json
+import os
 import re
 import secrets
 import sqlite3
@@ -289,12 +290,13 @@ class SqliteAccessStore:
         self._bucket_lock = threading.Lock()
 
     def _con(self) -> sqlite3.Connection:
+        """One connection per process and thread (never shared across a fork)."""
         con = getattr(self._local, "con", None)
-        if con is None:
+        if con is None or self._local.pid != os.getpid():
             con = sqlite3.connect(self._path, timeout=30.0, isolation_level=None,
                                   check_same_thread=False)
             con.execute("PRAGMA journal_mode=WAL")
-            self._local.con = con
+            self._local.con, self._local.pid = con, os.getpid()
         return con
 
     @contextmanager
