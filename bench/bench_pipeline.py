@@ -30,15 +30,19 @@ VERTICES_PER_SEGMENT2 = 7.4  # the humanoid's vertex count is about this times s
 
 
 def _make_mesh(target: int, figure: str, folder: Path) -> tuple[Path, int]:
-    """A GLB of the procedural figure with the vertex count closest to ``target``."""
+    """A GLB of the procedural figure with the vertex count closest to ``target`` (within
+    the default ``max_vertices``)."""
     from autoragdoll.pipeline import samples
+    from autoragdoll.pipeline.options import PipelineOptions
+
+    limit = PipelineOptions().max_vertices
 
     seg = max(6, round((target / VERTICES_PER_SEGMENT2) ** 0.5))
     best: tuple[int, int, object] | None = None
-    for s in (seg - 1, seg, seg + 1):
+    for s in (seg - 2, seg - 1, seg, seg + 1):
         tm = samples.make(figure, segments=s).mesh
         n = len(tm.vertices)
-        if best is None or abs(n - target) < abs(best[0] - target):
+        if n <= limit and (best is None or abs(n - target) < abs(best[0] - target)):
             best = (n, s, tm)
     assert best is not None
     path = folder / f"{figure}_{target}.glb"
