@@ -2,7 +2,8 @@
 
 Run from the repository root: ``python -m bench.bench_cli_models [--models ../shared/models]
 [--autoragdoll PATH]``. Each model runs in its own ``autoragdoll rig`` process (the console
-script on PATH, or the one given, e.g. a fresh venv's). Prints one row per model: exit
+script on PATH, or the one given, e.g. a fresh venv's; ``--hide-embree`` runs this Python's
+CLI with ``embreex`` hidden instead). Prints one row per model: exit
 status, vertices, wall seconds, pipeline seconds (timings.json), peak RSS of that process
 and microseconds per vertex; then the success count, the largest peak RSS and the median
 time per vertex.
@@ -16,6 +17,7 @@ import os
 import shutil
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,10 +26,14 @@ FORMATS = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 DEFAULT_MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
 
 
-def _rig(exe: str, model: Path, out: Path) -> tuple[int, float, float, str]:
+HIDE_EMBREE = ("import sys; sys.modules['embreex'] = None; "
+               "from autoragdoll.service.cli import main; raise SystemExit(main())")
+
+
+def _rig(cmd: list[str], model: Path, out: Path) -> tuple[int, float, float, str]:
     """Exit status, wall seconds, peak RSS (MB) and the last stderr line of one run."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([exe, "rig", str(model), "-o", str(out)], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([*cmd, "rig", str(model), "-o", str(out)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
     err = proc.stderr.read()
@@ -43,7 +49,10 @@ def main() -> None:
     ap.add_argument("--models", type=Path, default=DEFAULT_MODELS)
     ap.add_argument("--autoragdoll", default=shutil.which("autoragdoll") or "autoragdoll")
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
+    ap.add_argument("--hide-embree", action="store_true",
+                    help="run the CLI with embreex hidden (the fallback ray backend)")
     args = ap.parse_args()
+    cmd = [sys.executable, "-c", HIDE_EMBREE] if args.hide_embree else [args.autoragdoll]
     models = sorted(p for p in args.models.iterdir() if p.suffix.lower() in FORMATS)
     if not models:
         raise SystemExit(f"no models in {args.models}")
@@ -53,7 +62,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for model in models:
             out = Path(tmp) / model.stem
-            code, wall, peak, tail = _rig(args.autoragdoll, model, out)
+            code, wall, peak, tail = _rig(cmd, model, out)
             verts, pipe = 0, float("nan")
             if code == 0:
                 diag = json.loads((out / "diagnostics.json").read_text())

@@ -236,6 +236,8 @@ GRID_TRIANGLES_PER_CELL = 1.0  # target mean triangles per occupied grid cell
 GRID_MAX_CELLS = 256  # cells along the longest axis at most
 GRID_STEP_BUDGET = 16_384  # ray steps (of one cell) traversed per batch: bounds memory
 GRID_PAIR_BUDGET = 1 << 18  # (ray, triangle) pairs tested per batch
+GRID_BIN_BUDGET_PER_FACE = 16  # grid entries per triangle at most (slanted slivers)
+GRID_BIN_SLACK = 1 << 20
 
 
 class GridRays:
@@ -263,7 +265,11 @@ class GridRays:
         size = float(np.linalg.norm(extent)) or 1.0
         self._eps = REL_EPS * size
         self._cell = self._cell_size(extent, size)
-        self._res = np.maximum(np.ceil(extent / self._cell).astype(np.int64), 1)
+        while True:  # coarsen until the triangles' boxes cover a bounded number of cells
+            self._res = np.maximum(np.ceil(extent / self._cell).astype(np.int64), 1)
+            if self._binned_count() <= GRID_BIN_BUDGET_PER_FACE * len(self._tri) + GRID_BIN_SLACK:
+                break
+            self._cell *= 1.5
         self._start, self._items = self._bin_triangles()
 
     def _cell_size(self, extent: F64, size: float) -> float:
@@ -282,6 +288,14 @@ class GridRays:
 
     def _flat(self, c: I64) -> I64:
         return np.asarray((c[:, 0] * self._res[1] + c[:, 1]) * self._res[2] + c[:, 2], np.int64)
+
+    def _binned_count(self) -> int:
+        """How many (cell, triangle) entries binning at the current cell size makes."""
+        if len(self._tri) == 0:
+            return 0
+        span = (self._cells(self._tri.max(axis=1) + self._eps)
+                - self._cells(self._tri.min(axis=1) - self._eps) + 1)
+        return int(span.prod(axis=1).sum())
 
     def _bin_triangles(self) -> tuple[I64, I64]:
         """CSR of cell -> triangles whose box overlaps it: (cells + 1,) starts and items."""

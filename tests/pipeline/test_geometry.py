@@ -203,3 +203,25 @@ def test_long_stages_report_fractions_and_can_be_stopped_inside() -> None:
 
     with pytest.raises(Canceled):
         run_pipeline(source, PipelineOptions(), progress=stop)
+
+
+def test_grid_stays_bounded_for_long_slanted_slivers() -> None:
+    """Thin triangles across the whole box would each cover a cube of cells: the grid
+    coarsens instead, and still answers exactly."""
+    rng = np.random.default_rng(8)
+    a = rng.random((400, 3))
+    b = 1.0 - a
+    c = a + 1e-3 * rng.normal(size=(400, 3))
+    v = np.concatenate([a, b, c])
+    f = np.arange(1200).reshape(3, -1).T
+    grid = geometry.GridRays(trimesh.Trimesh(v, f, process=False))
+    assert len(grid._items) <= geometry.GRID_BIN_BUDGET_PER_FACE * 400 + geometry.GRID_BIN_SLACK
+    o = rng.random((200, 3)) * 0.2
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    brute = np.zeros(200, bool)
+    for i in range(200):
+        t, ok = grid._intersect(np.repeat(o[i:i + 1], 400, 0), np.repeat(d[i:i + 1], 400, 0),
+                                np.arange(400))
+        brute[i] = bool((ok & (t <= 2.0)).any())
+    assert np.array_equal(grid.occluded(o, d, np.full(200, 2.0)), brute)
