@@ -112,11 +112,40 @@ def encode_changes(changes: dict[str, Any]) -> dict[str, str]:
     return {k: (v if k in _RAW_FIELDS else json.dumps(v)) for k, v in changes.items()}
 
 
+@dataclass(frozen=True, slots=True)
+class Caps:
+    """Admission limits checked atomically with a job's creation."""
+
+    tenant_active: int
+    queued: int
+
+
+class OverCap(Exception):
+    """A job was not created: ``which`` ("tenant" or "queue") had ``count`` >= ``limit``."""
+
+    def __init__(self, which: str, count: int, limit: int) -> None:
+        super().__init__(f"{which}: {count} >= {limit}")
+        self.which, self.count, self.limit = which, count, limit
+
+
+_CREATE_CAPPED_SCRIPT = """
+local active = redis.call('ZCARD', KEYS[2]) + redis.call('ZCARD', KEYS[3])
+if active >= tonumber(ARGV[1]) then return {'tenant', active} end
+local queued = redis.call('ZCARD', KEYS[4])
+if queued >= tonumber(ARGV[2]) then return {'queue', queued} end
+redis.call('HSET', KEYS[1], unpack(cjson.decode(ARGV[3])))
+for i = 4, 7 do redis.call('ZADD', KEYS[i], 0, ARGV[4]) end
+return {'ok', 0}
+"""
+
+
 class JobStore(Protocol):
     """Where job records live. ``update`` is the only way a record changes after creation."""
 
-    def create(self, job: JobRecord) -> None:
-        """Insert a new record (status queued)."""
+    def create(self, job: JobRecord, caps: Caps | None = None) -> None:
+        """Insert a new record (status queued). With ``caps``, atomically: raise
+        :class:`OverCap` instead when the job's tenant already has ``caps.tenant_active``
+        queued or running jobs, or ``caps.queued`` jobs are queued in all."""
 
     def get(self, job_id: str) -> JobRecord | None:
         """The record, or None when the id is unknown."""
@@ -185,6 +214,7 @@ class RedisJobStore:
         self._probe = probe or client
         self._p = prefix
         self._cas = client.register_script(_CAS_SCRIPT)
+        self._create_capped_script = client.register_script(_CREATE_CAPPED_SCRIPT)
 
     @classmethod
     def from_url(cls, url: str, prefix: str) -> RedisJobStore:
@@ -212,13 +242,27 @@ class RedisJobStore:
     def _idx(self) -> str:
         return f"{self._p}:idx:"
 
-    def create(self, job: JobRecord) -> None:
+    def create(self, job: JobRecord, caps: Caps | None = None) -> None:
+        if caps is not None:
+            self._create_capped(job, caps)
+            return
         pipe = self._r.pipeline(transaction=True)
         pipe.hset(self._key(job.id), mapping=job.to_fields())
         for idx in (self._idx, self._tidx(job.tenant)):
             pipe.zadd(idx + "all", {job.id: 0})
             pipe.zadd(idx + job.status, {job.id: 0})
         pipe.execute()
+
+    def _create_capped(self, job: JobRecord, caps: Caps) -> None:
+        tidx = self._tidx(job.tenant)
+        flat = [v for pair in job.to_fields().items() for v in pair]
+        keys = [self._key(job.id), tidx + QUEUED, tidx + RUNNING, self._idx + QUEUED,
+                self._idx + "all", tidx + "all", tidx + job.status]
+        which, count = self._create_capped_script(
+            keys=keys, args=[caps.tenant_active, caps.queued, json.dumps(flat), job.id])
+        if which != "ok":
+            limit = caps.tenant_active if which == "tenant" else caps.queued
+            raise OverCap(str(which), int(count), limit)
 
     def get(self, job_id: str) -> JobRecord | None:
         fields = self._r.hgetall(self._key(job_id))
@@ -345,14 +389,26 @@ class SqliteJobStore:
             raise
         con.execute("COMMIT")
 
-    def create(self, job: JobRecord) -> None:
+    def create(self, job: JobRecord, caps: Caps | None = None) -> None:
         with self._tx() as con:
+            if caps is not None:
+                self._check_caps(con, job.tenant, caps)
             con.execute(
                 "INSERT INTO jobs (id, status, token, expires_at, tenant, record) "
                 "VALUES (?, ?, ?, ?, ?, ?)",
                 (job.id, job.status, job.token, job.expires_at, job.tenant,
                  json.dumps(job.to_fields())),
             )
+
+    @staticmethod
+    def _check_caps(con: sqlite3.Connection, tenant: str, caps: Caps) -> None:
+        active = con.execute("SELECT COUNT(*) FROM jobs WHERE tenant = ? AND status IN (?, ?)",
+                             (tenant, QUEUED, RUNNING)).fetchone()[0]
+        if active >= caps.tenant_active:
+            raise OverCap("tenant", int(active), caps.tenant_active)
+        queued = con.execute("SELECT COUNT(*) FROM jobs WHERE status = ?", (QUEUED,)).fetchone()[0]
+        if queued >= caps.queued:
+            raise OverCap("queue", int(queued), caps.queued)
 
     def get(self, job_id: str) -> JobRecord | None:
         row = self._con().execute("SELECT record FROM jobs WHERE id = ?", (job_id,)).fetchone()

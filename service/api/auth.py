@@ -19,7 +19,7 @@ from typing import Any
 import anyio
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from autoragdoll.service.jobstore import QUEUED, UNFINISHED, JobRecord, JobStore
+from autoragdoll.service.jobstore import QUEUED, UNFINISHED, Caps, JobRecord, JobStore, OverCap
 from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, problem
 from autoragdoll.service.settings import Settings
 from autoragdoll.service.tenants import OPEN_TENANT, AccessStore, ApiKey, secret_matches, split_key
@@ -186,16 +186,27 @@ def admission(settings: Settings, store: JobStore, access: AccessStore, principa
     A retry whose Idempotency-Key is already recorded is let through: it creates nothing."""
     if idempotency_key and access.peek_idempotency(principal.tenant, idempotency_key):
         return None
-    retry = {"Retry-After": str(settings.limit_retry_after_s)}
     active = store.count(UNFINISHED, tenant=principal.tenant)
     if active >= settings.max_active_jobs_per_tenant:
-        return (problem("too-many-active-jobs", f"tenant has {active} queued or running jobs; "
-                        f"the limit is {settings.max_active_jobs_per_tenant}"), retry)
+        return over_cap(settings, OverCap("tenant", active, settings.max_active_jobs_per_tenant))
     depth = store.count({QUEUED})
     if depth >= settings.max_queue_depth:
-        return (problem("queue-full", f"{depth} jobs are queued; the limit is "
-                        f"{settings.max_queue_depth}"), retry)
+        return over_cap(settings, OverCap("queue", depth, settings.max_queue_depth))
     return None
+
+
+def caps(settings: Settings) -> Caps:
+    """The admission limits the store enforces atomically when it creates a job."""
+    return Caps(tenant_active=settings.max_active_jobs_per_tenant, queued=settings.max_queue_depth)
+
+
+def over_cap(settings: Settings, exc: OverCap) -> tuple[dict[str, Any], dict[str, str]]:
+    """The 429 (tenant) or 503 (whole queue) answer to a full queue."""
+    retry = {"Retry-After": str(settings.limit_retry_after_s)}
+    if exc.which == "tenant":
+        return (problem("too-many-active-jobs", f"tenant has {exc.count} queued or running "
+                        f"jobs; the limit is {exc.limit}"), retry)
+    return (problem("queue-full", f"{exc.count} jobs are queued; the limit is {exc.limit}"), retry)
 
 
 async def _answer(send: Send, document: dict[str, Any], headers: dict[str, str]) -> None:

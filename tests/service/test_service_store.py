@@ -217,3 +217,48 @@ def test_orphan_sweep_removes_old_files_without_a_record_only(store: JobStore,
     assert storage.names(owned.id) == ["input.obj"]  # its record exists
     assert storage.names(in_flight.id) == ["input.obj"]  # younger than the grace period
     assert sweep_orphans(store, storage, grace_s=ORPHAN_GRACE_S) == 0
+
+
+def test_caps_hold_under_concurrent_creates(tmp_path, redis_url) -> None:
+    """20 threads creating jobs of one tenant at once: exactly the cap gets in, in both
+    stores; the queue cap counts every tenant."""
+    import threading
+
+    from service_stack import delete_prefix
+
+    from autoragdoll.service.jobstore import (
+        Caps,
+        JobRecord,
+        OverCap,
+        RedisJobStore,
+        SqliteJobStore,
+        new_job_id,
+    )
+
+    prefix = "ardt-caps-" + new_job_id()[:8]
+    stores = [SqliteJobStore(tmp_path / "jobs.sqlite"), RedisJobStore.from_url(redis_url, prefix)]
+    try:
+        for store in stores:
+            created, refused = [], []
+
+            def one(tenant: str, store=store, created=created, refused=refused) -> None:
+                job = JobRecord(id=new_job_id(), status="queued", filename="a.obj", file_type="obj",
+                                size=1, options={}, created_at=0.0, tenant=tenant)
+                try:
+                    store.create(job, Caps(tenant_active=5, queued=8))
+                    created.append(tenant)
+                except OverCap as exc:
+                    refused.append(exc.which)
+
+            threads = [threading.Thread(target=one, args=("a" if i < 20 else "b",)) for i in range(30)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            name = type(store).__name__
+            assert len(created) == 8 and max(created.count("a"), created.count("b")) <= 5, name
+            assert store.count({"queued"}) == 8
+            assert store.count({"queued"}, tenant="a") == created.count("a")
+            assert set(refused) <= {"tenant", "queue"} and len(refused) == 22
+    finally:
+        delete_prefix(redis_url, prefix)

@@ -13,7 +13,7 @@ from fastapi import APIRouter, File, Form, Header, Query, Request, Response, Upl
 from fastapi.concurrency import run_in_threadpool
 
 from autoragdoll.service import audit, webhooks
-from autoragdoll.service.api.auth import Principal, admission
+from autoragdoll.service.api.auth import Principal, caps, over_cap
 from autoragdoll.service.api.deps import (
     AccessDep,
     JobDep,
@@ -32,6 +32,7 @@ from autoragdoll.service.jobstore import (
     QUEUED,
     UNFINISHED,
     JobRecord,
+    OverCap,
     new_job_id,
 )
 from autoragdoll.service.problems import problem, service_error
@@ -126,8 +127,7 @@ async def create_job(
     del data  # the input is streamed into the storage from the spooled upload
     await file.seek(0)
     try:
-        await run_in_threadpool(_accept, job, file.file, store, storage, queue, access, principal,
-                                settings)
+        await run_in_threadpool(_accept, job, file.file, store, storage, queue, settings)
     except BaseException:
         if key is not None:
             await run_in_threadpool(access.release_idempotency, principal.tenant, key, job.id)
@@ -185,20 +185,19 @@ def _claim(access: AccessStore, store: StoreDep, principal: Principal, key: str,
 
 
 def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageDep,
-            queue: QueueDep, access: AccessStore, principal: Principal,
-            settings: SettingsDep) -> None:
+            queue: QueueDep, settings: SettingsDep) -> None:
     """Store the input, record the job, enqueue it; a job that cannot be enqueued fails.
 
-    The admission limits are checked again just before the record is written (the access
-    middleware checked them before the body arrived). When the record cannot be written the
-    input is deleted again (the orphan sweep of :mod:`autoragdoll.service.retention` catches
-    what a crash between the two steps leaves)."""
-    refusal = admission(settings, store, access, principal, None)
-    if refusal is not None:
-        raise ProblemError(*refusal)
+    The store enforces the admission limits atomically as it writes the record (the access
+    middleware checked them once before the body arrived). When the record is not written
+    the input is deleted again (the orphan sweep of :mod:`autoragdoll.service.retention`
+    catches what a crash between the two steps leaves)."""
     storage.put_file(job.id, input_name(job.file_type), upload)
     try:
-        store.create(job)
+        store.create(job, caps(settings))
+    except OverCap as exc:  # the queue filled while the body arrived
+        storage.delete(job.id)
+        raise ProblemError(*over_cap(settings, exc)) from exc
     except Exception as exc:  # store down: no job exists, so neither may its input
         log.exception("recording job %s failed", job.id)
         storage.delete(job.id)
