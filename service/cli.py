@@ -1,4 +1,4 @@
-"""The ``autoragdoll`` command: sample, rig, and (from autoragdoll.service.serve) serve and submit."""
+"""The ``autoragdoll`` command: sample, rig, and (from autoragdoll.service.serve) serve, worker and submit."""
 
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ from autoragdoll.service.app import create_app
 from autoragdoll.service.jobstore import JobRecord, new_job_id, open_store
 from autoragdoll.service.problems import problem_type
 from autoragdoll.service.retention import sweep, sweep_orphans
-from autoragdoll.service.s3storage import S3Storage
+from autoragdoll.service.s3storage import S3Storage, make_client
 from autoragdoll.service.settings import MIB, Settings
 from autoragdoll.service.storage import LocalStorage, Storage, StorageUnavailable, open_storage
 
@@ -104,9 +104,9 @@ def test_s3_discards_what_a_killed_writer_left(s3_endpoint: str, tmp_path: Path)
 
 
 def test_unreachable_store_raises_storage_unavailable(tmp_path: Path) -> None:
-    dead = f"http://127.0.0.1:{free_port()}"
-    storage = open_storage(Settings(data_dir=tmp_path, artifact_store="s3://b-u-c/k",
-                                    s3_endpoint_url=dead))
+    dead = Settings(data_dir=tmp_path, artifact_store="s3://b-u-c/k",
+                    s3_endpoint_url=f"http://127.0.0.1:{free_port()}")
+    storage = S3Storage(make_client(dead, attempts=1), dead.s3_bucket, dead.s3_prefix)
     for call in (storage.ping, lambda: storage.get(JOB, "a"), lambda: storage.put(JOB, "a", b"x"),
                  lambda: storage.names(JOB), lambda: storage.jobs_before(time.time())):
         with pytest.raises(StorageUnavailable):
