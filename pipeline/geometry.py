@@ -182,7 +182,16 @@ class RigSurface:
     @staticmethod
     def build(mesh: Mesh) -> RigSurface:
         """The rigged surface of ``mesh`` with its ray index (built lazily, then kept)."""
-        faces = rigged_faces(mesh)
+        return RigSurface.over(mesh, rigged_faces(mesh))
+
+    @property
+    def every_face(self) -> int:
+        """Number of faces indexed."""
+        return len(self.mesh.faces)
+
+    @staticmethod
+    def over(mesh: Mesh, faces: I64) -> RigSurface:
+        """A ray index over the given faces of ``mesh`` (any subset of its faces)."""
         tm = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), faces, process=False)
         backend = "embree" if embree_available() else "grid"
         if backend == "embree":

@@ -18,7 +18,8 @@ each body diffuses on its own; a body none of whose vertices sees a bone (or eve
 when ray casting is unavailable) ignores visibility and uses plain nearest-bone heat.
 
 Visibility rays go through the run's shared :class:`~autoragdoll.pipeline.geometry.RigSurface`
-(the rigged faces: unrigged props and eyes do not hide a body's own bones). Candidate bones
+when every face is rigged (else through one over all faces: unrigged props and eyes hide
+bones too, as they always did). Candidate bones
 are tested nearest first, and a farther one only while no nearer one is seen (or it ties).
 
 Bodies with up to EXACT_MAX_VERTICES rigged vertices are solved exactly (sparse LU). Larger
@@ -47,6 +48,7 @@ from autoragdoll.pipeline.geometry import (
     TINY,
     RigSurface,
     model_size,
+    segment_distances,
     submesh,
 )
 from autoragdoll.pipeline.options import PipelineOptions
@@ -87,7 +89,7 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
     dense = np.zeros((n, len(drivers)), dtype=np.float64)
     rig = np.asarray(mesh.rig_mask, dtype=bool)
     if rig.any():
-        rays = surface if surface is not None else RigSurface.build(mesh)
+        rays = _occluders(mesh, surface)
         dense[rig] = _heat_weights(mesh, rig, a, b, bone_driver, len(drivers), rays, report)
     if (~rig).any():
         dense[~rig] = _rigid_weights(mesh, ~rig, a, b, bone_driver, len(drivers))
@@ -95,6 +97,16 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
     joints = np.where(weights > 0.0, drivers[slot], 0)
     report(1.0)
     return SkinWeights(joints=frozen_array(joints, np.int64), weights=frozen_array(weights, np.float64))
+
+
+def _occluders(mesh: Mesh, surface: RigSurface | None) -> RigSurface:
+    """The ray index visibility is tested against: every face of the mesh, so that unrigged
+    parts (props, eyes) still hide bones as solid surfaces do. That is the run's shared
+    index when every face is rigged; a mesh with unrigged faces gets a second one."""
+    faces = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
+    if surface is not None and surface.every_face == len(faces):
+        return surface
+    return RigSurface.over(mesh, faces)
 
 
 def _single_joint(n: int, root: int) -> SkinWeights:
@@ -106,37 +118,21 @@ def _single_joint(n: int, root: int) -> SkinWeights:
 
 
 def _nearest_bones(points: F64, a: F64, b: F64, k: int) -> tuple[I64, F64, F64]:
-    """The k nearest bones of each point, sorted by distance: ids, distances, closest points.
-
-    Candidates are chosen on squared distances from matrix products (centred coordinates),
-    then measured exactly.
-    """
-    p, s = len(points), len(a)
+    """The k nearest bones of each point, sorted by distance: ids, distances, closest points."""
+    p = len(points)
     ids = np.empty((p, k), dtype=np.int64)
     dist = np.empty((p, k), dtype=np.float64)
     near = np.empty((p, k, 3), dtype=np.float64)
-    centre = 0.5 * (a.min(axis=0) + b.max(axis=0))
-    ca, ab = a - centre, b - a
-    length2 = np.maximum((ab * ab).sum(axis=1), TINY)
     for lo in range(0, p, DISTANCE_CHUNK):
         hi = min(lo + DISTANCE_CHUNK, p)
-        x = points[lo:hi] - centre
-        if k < s:
-            xa = x @ ca.T  # (q, s)
-            t = np.clip((x @ ab.T - (ca * ab).sum(axis=1)) / length2, 0.0, 1.0)
-            d2 = ((x * x).sum(axis=1)[:, None] - 2.0 * xa + (ca * ca).sum(axis=1)
-                  + t * (2.0 * ((ca * ab).sum(axis=1) - x @ ab.T) + t * length2))
-            part = np.argpartition(d2, k - 1, axis=1)[:, :k]
-        else:
-            part = np.tile(np.arange(s), (hi - lo, 1))
-        tt = np.clip(np.einsum("qck,qck->qc", x[:, None, :] - ca[part], ab[part])
-                     / length2[part], 0.0, 1.0)
-        c = a[part] + tt[..., None] * ab[part]
-        d = np.linalg.norm(points[lo:hi, None, :] - c, axis=2)
-        order = np.argsort(d, axis=1, kind="stable")
-        ids[lo:hi] = np.take_along_axis(part, order, axis=1)
-        dist[lo:hi] = np.take_along_axis(d, order, axis=1)
-        near[lo:hi] = np.take_along_axis(c, order[..., None], axis=1)
+        d, c = segment_distances(points[lo:hi], a, b)
+        part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.tile(
+            np.arange(d.shape[1]), (hi - lo, 1))
+        order = np.argsort(np.take_along_axis(d, part, axis=1), axis=1, kind="stable")
+        sel = np.take_along_axis(part, order, axis=1)
+        ids[lo:hi] = sel
+        dist[lo:hi] = np.take_along_axis(d, sel, axis=1)
+        near[lo:hi] = np.take_along_axis(c, sel[..., None], axis=1)
     return ids, dist, near
 
 
