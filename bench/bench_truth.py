@@ -1,14 +1,21 @@
 """Compare generated skeletons with reference rigs: glTF skins, elephant.tgf, procedural truth.
 
-Run: ``python -m bench.bench_truth``. For each model it prints, as shares of the model's
-height: the mean distance from each reference joint to our nearest bone (recall) and from
-each of our joints to the nearest reference bone (precision), plus joint counts. Reference
-joints of a skin are its bind pose: mesh node world matrix @ inverse(inverseBindMatrix).
+Run: ``python -m bench.bench_truth`` (``--models`` for the glTF reference rigs only). For each
+model it prints, as shares of the model's height: the mean distance from each reference joint
+to our nearest bone (recall) and from each of our joints to the nearest reference bone
+(precision), plus joint counts. Then, in RigNet units (shares of the longest bounding-box
+side): CD-J2J, the symmetric chamfer distance between the two joint sets, and CD-J2B, the
+symmetric joint-to-bone chamfer distance; the joint-count ratio (ours / reference); and the
+named-joint error, the mean distance between our joint for a VRM humanBone and the reference
+rig's joint for it, as a share of the height (over the bones both rigs name). Reference joints
+of a skin are its bind pose: mesh node world matrix @ inverse(inverseBindMatrix).
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pygltflib
@@ -19,6 +26,36 @@ from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import Skeleton
 
 MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
+
+_SIDES = {"left": "L", "right": "R"}
+# Reference humanBone maps of the dev rigs (truth data, read off each rig's own bone names and,
+# for cesiumman's unnamed nodes, its skin joint order): VRM humanBone -> joint name or index.
+_LIMBS_SINBAD = {"Shoulder": "Clavicle", "UpperArm": "Humerus", "LowerArm": "Ulna",
+                 "Hand": "Hand", "UpperLeg": "Thigh", "LowerLeg": "Calf", "Foot": "Foot",
+                 "Toes": "Toe"}
+_LIMBS_ROBOT = {"Shoulder": "Shoulder", "UpperArm": "UpperArm", "LowerArm": "LowerArm",
+                "Hand": "Palm2", "UpperLeg": "UpperLeg", "LowerLeg": "LowerLeg", "Foot": "Foot"}
+REFERENCE_HUMANOID: dict[str, dict[str, str | int]] = {
+    "sinbad.glb": {"hips": "Root", "spine": "Stomach", "chest": "Chest", "neck": "Neck",
+                   "head": "Head",
+                   **{f"{side}{role}": f"{bone}.{s}" for side, s in _SIDES.items()
+                      for role, bone in _LIMBS_SINBAD.items()}},
+    "robot_expressive.glb": {"hips": "Hips", "spine": "Abdomen", "chest": "Torso_1",
+                             "neck": "Neck", "head": "Head",
+                             **{f"{side}{role}": f"{bone}{s}" for side, s in _SIDES.items()
+                                for role, bone in _LIMBS_ROBOT.items()}},
+    "cesiumman.glb": {"hips": 0, "spine": 1, "chest": 2, "neck": 3, "head": 4,
+                      "leftUpperArm": 5, "rightUpperArm": 6, "leftLowerArm": 7,
+                      "rightLowerArm": 8, "leftHand": 9, "rightHand": 10,
+                      "leftUpperLeg": 11, "rightUpperLeg": 12, "leftLowerLeg": 13,
+                      "rightLowerLeg": 14, "leftFoot": 15, "rightFoot": 16, "leftToes": 17,
+                      "rightToes": 18},
+}
+VRM_REQUIRED = ("hips", "spine", "head",
+                *(f"{s}{b}" for s in ("left", "right")
+                  for b in ("UpperLeg", "LowerLeg", "Foot", "UpperArm", "LowerArm", "Hand")))
+TRUTH_MODELS = ("cesiumman.glb", "sinbad.glb", "robot_expressive.glb", "fox.glb",
+                "riggedsimple.glb")
 
 
 def _local(node: pygltflib.Node) -> np.ndarray:
@@ -36,6 +73,13 @@ def _local(node: pygltflib.Node) -> np.ndarray:
 
 def skin_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(joints (k, 3), bones (b, 2)) of every skin in a GLB, in the loaded mesh's frame."""
+    joints, bones, _ = skin_reference_named(path)
+    return joints, bones
+
+
+def skin_reference_named(path: Path) -> tuple[np.ndarray, np.ndarray, list[str | None]]:
+    """Like :func:`skin_reference`, plus each joint's node name; a joint shared by several
+    skins is listed once."""
     g = pygltflib.GLTF2().load(str(path))
     blob = g.binary_blob()
     parent = {c: i for i, n in enumerate(g.nodes) for c in (n.children or [])}
@@ -43,7 +87,10 @@ def skin_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
     def world(i: int) -> np.ndarray:
         return world(parent[i]) @ _local(g.nodes[i]) if i in parent else _local(g.nodes[i])
 
-    joints, bones = [], []
+    joints: list[np.ndarray] = []
+    bones: list[tuple[int, int]] = []
+    names: list[str | None] = []
+    index: dict[int, int] = {}
     for s, skin in enumerate(g.skins):
         acc = g.accessors[skin.inverseBindMatrices]
         view = g.bufferViews[acc.bufferView]
@@ -51,11 +98,13 @@ def skin_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
         ibm = np.frombuffer(blob, np.float32, acc.count * 16, off).reshape(-1, 4, 4)
         mesh_node = next(i for i, n in enumerate(g.nodes) if n.skin == s)
         pos = (world(mesh_node) @ np.linalg.inv(ibm.transpose(0, 2, 1).astype(float)))[:, :3, 3]
-        base = len(joints)
-        index = {j: base + k for k, j in enumerate(skin.joints)}
-        joints += list(pos)
-        bones += [(index[parent[j]], index[j]) for j in skin.joints if parent.get(j) in index]
-    return np.array(joints), np.array(bones, np.int64).reshape(-1, 2)
+        for k, j in enumerate(skin.joints):
+            if j not in index:
+                index[j] = len(joints)
+                joints.append(pos[k])
+                names.append(g.nodes[j].name)
+    bones = [(index[parent[j]], index[j]) for j in index if parent.get(j) in index]
+    return np.array(joints), np.array(bones, np.int64).reshape(-1, 2), names
 
 
 def tgf_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +135,77 @@ def compare(skel: Skeleton, joints: np.ndarray, bones: np.ndarray, height: float
             f"ref→ours {100 * recall:5.1f}%   ours→ref {100 * precision:5.1f}%")
 
 
+def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1)
+
+
+def rignet_scores(skel: Skeleton, joints: np.ndarray, bones: np.ndarray,
+                  longest: float) -> dict[str, float]:
+    """CD-J2J and CD-J2B over the longest bounding-box side, and the joint-count ratio."""
+    ours = skel.positions
+    j2j = 0.5 * (_nearest(ours, joints).mean() + _nearest(joints, ours).mean())
+    j2b = 0.5 * (_bone_distance(ours, joints, bones).mean()
+                 + _bone_distance(joints, ours, skel.bones).mean())
+    return {"cd_j2j": float(j2j / longest), "cd_j2b": float(j2b / longest),
+            "count_ratio": len(ours) / len(joints)}
+
+
+def named_error(skel: Skeleton, joints: np.ndarray, names: list[str | None],
+                truth: dict[str, str | int], height: float) -> tuple[float | None, int]:
+    """Mean humanBone joint distance over the height, and how many VRM-required bones our
+    skeleton names (``skel.humanoid``, humanBone -> joint name)."""
+    ours: dict[str, str] = dict(getattr(skel, "humanoid", None) or {})
+    required = sum(b in ours for b in VRM_REQUIRED)
+    where = {n: i for i, n in enumerate(skel.names)}
+    errs = []
+    for bone, ref in truth.items():
+        k = ref if isinstance(ref, int) else names.index(ref)
+        if bone in ours and ours[bone] in where:
+            errs.append(float(np.linalg.norm(skel.positions[where[ours[bone]]] - joints[k])))
+    return (float(np.mean(errs)) / height if errs else None), required
+
+
+def truth_table() -> list[dict[str, Any]]:
+    """One row of scores per reference-rigged dev model."""
+    rows = []
+    for name in TRUTH_MODELS:
+        path = MODELS / name
+        if not path.exists():
+            continue
+        joints, bones, names = skin_reference_named(path)
+        res = run_pipeline(MeshSource(path.read_bytes(), path.suffix[1:]), PipelineOptions())
+        v = res.mesh.vertices
+        height = float(np.ptp(v @ res.mesh.up))
+        row: dict[str, Any] = {"model": name, "ref_joints": len(joints),
+                               "joints": len(res.skeleton.names),
+                               **rignet_scores(res.skeleton, joints, bones,
+                                               float(np.ptp(v, axis=0).max()))}
+        row["classification"] = getattr(res.skeleton, "classification", "")
+        err, req = named_error(res.skeleton, joints, names, REFERENCE_HUMANOID.get(name, {}),
+                               height)
+        row["named_error"], row["vrm_required"] = err, req
+        rows.append(row)
+    return rows
+
+
+def print_truth_table(rows: list[dict[str, Any]]) -> None:
+    print("| model | class | ref joints | ours | ratio | CD-J2J | CD-J2B | named err / H "
+          "| VRM required |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        ne = "—" if r["named_error"] is None else f"{100 * r['named_error']:.1f}%"
+        print(f"| {r['model']} | {r['classification'] or '—'} | {r['ref_joints']} | "
+              f"{r['joints']} | {r['count_ratio']:.2f}x | {100 * r['cd_j2j']:.2f}% | "
+              f"{100 * r['cd_j2b']:.2f}% | {ne} | {r['vrm_required']}/15 |")
+    if rows:
+        print(f"mean CD-J2J {100 * np.mean([r['cd_j2j'] for r in rows]):.2f}%, "
+              f"median ratio {np.median([r['count_ratio'] for r in rows]):.2f}x")
+
+
 def main() -> None:
+    print_truth_table(truth_table())
+    if "--models" in sys.argv[1:]:
+        return
     for name in samples.NAMES:
         s = samples.make(name)
         t = samples.true_skeleton(s)
