@@ -45,6 +45,13 @@ class PipelineOptions(BaseModel):
     root: Literal["pelvis", "central"] = Field(
         "pelvis", description="Root choice: humanoid pelvis when found, else the most central joint."
     )
+    bone_names: Literal["standard", "vrm", "mixamo", "unreal"] = Field(
+        "standard",
+        description="Joint naming in skeleton.json, the GLB, ragdoll.json and MJCF: our own "
+        "('pelvis', 'thigh_l'), VRM 1.0 humanBones ('hips', 'leftUpperLeg'), Mixamo "
+        "('mixamorig:Hips', 'mixamorig:LeftUpLeg') or Unreal ('pelvis', 'thigh_l', 'spine_01'). "
+        "Joints with no standard role keep their own names.",
+    )
     shape: Literal["ellipsoid", "capsule", "box"] = Field(
         "capsule", description="Ragdoll body shape."
     )

@@ -206,6 +206,10 @@ class Skeleton:
         joint of the bone segment it lies on); every value is a joint with a child
     up : (3,) float64
     loops : joint index pairs closing a cut loop of the axis (the cut's two ends)
+    classification : "biped", "quadruped" or "other"
+    forward : (3,) float64 unit vector the character faces, or None when it has no front
+    humanoid : VRM 1.0 humanBone -> joint name (bipeds: every required bone)
+    quadruped : quadruped role -> joint name (quadrupeds)
     """
 
     names: tuple[str, ...]
@@ -216,6 +220,10 @@ class Skeleton:
     up: F64
     diagnostics: dict[str, Any] = field(default_factory=dict)
     loops: tuple[tuple[int, int], ...] = ()
+    classification: str = "other"
+    forward: F64 | None = None
+    humanoid: dict[str, str] = field(default_factory=dict)
+    quadruped: dict[str, str] = field(default_factory=dict)
 
     @property
     def bones(self) -> I64:

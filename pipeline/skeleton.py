@@ -16,6 +16,7 @@ import networkx as nx
 import numpy as np
 import trimesh
 
+from autoragdoll.pipeline import biped_template, bone_names, classification
 from autoragdoll.pipeline.errors import DegenerateSkeleton
 from autoragdoll.pipeline.geometry import RigSurface, is_watertight, segment_distance
 from autoragdoll.pipeline.options import PipelineOptions
@@ -66,11 +67,23 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     joints = _place_joints(curve, np.deg2rad(options.bend_angle_deg))
     if len(joints.positions) < 2:
         raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
-    roles = {joints.node_joint[n]: r for n, r in enumerate(axis.node_role)
-             if r and n in joints.node_joint}
-    root = _choose_root(joints, roles, options)
+    template = biped_template.build(mesh, axis, curve)
+    kind = classification.classify(mesh, curve, biped_found=template is not None)
+    up = np.asarray(mesh.up, np.float64)
+    template_roles: dict[int, str] = {}
+    if template is not None:
+        joints, template_roles = _with_template(template, joints)
+        roles = {0: "pelvis"}
+        root = 0
+    else:
+        roles = {joints.node_joint[n]: r for n, r in enumerate(axis.node_role)
+                 if r and n in joints.node_joint}
+        root = _choose_root(joints, roles, options)
     order, parent = _tree_order(joints, root)
-    names = _names(order, parent, joints.positions, roles, np.asarray(mesh.up, np.float64))
+    names = _names(order, parent, joints.positions, roles, up)
+    humanoid: dict[str, str] = {}
+    if template is not None:
+        names, humanoid = _template_names(order, names, template_roles, options)
     remap = {j: i for i, j in enumerate(order)}
     parents = np.array([-1 if parent[j] < 0 else remap[parent[j]] for j in order], np.int64)
     rig = surface if surface is not None else RigSurface.build(mesh)
@@ -84,13 +97,71 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
         "root": names[0],
         "joints_inside": float(np.mean(rig.contains(positions))) if not rig.empty else 0.0,
         "humanoid": "pelvis" in roles.values(),
+        "classification": {"kind": kind.kind, **kind.evidence},
     }
+    forward = None
+    if template is not None:
+        forward = frozen_array(template.forward, np.float64)
+        diag["forward"] = {"direction": template.forward, **template.evidence}
     loops = _loop_joints(axis, curve, joints.node_joint, remap, positions)
     return Skeleton(
         names=tuple(names), parents=frozen_array(parents), positions=frozen_array(positions),
         root=0, vertex_joint=frozen_array(vertex_joint), up=frozen_array(mesh.up, np.float64),
-        diagnostics=diag, loops=loops,
+        diagnostics=diag, loops=loops, classification=kind.kind, forward=forward,
+        humanoid=humanoid,
     )
+
+
+# ----------------------------------------------------------------------------- templates
+
+
+def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joints, dict[int, str]]:
+    """Template joints (first, the hips at 0) plus the generic joints of every curve branch
+    the template does not claim, hung from the nearest template joint; and joint -> role."""
+    k = len(tpl.bones)
+    positions: list[F64] = list(tpl.positions)
+    edges = [(int(p), i) for i, p in enumerate(tpl.parents.tolist()) if p >= 0]
+    claimed_joint = {generic.node_joint[n] for n in tpl.claimed_nodes if n in generic.node_joint}
+    new_of: dict[int, int] = {}
+
+    def mapped(j: int) -> int:
+        if j in claimed_joint:
+            d = np.linalg.norm(tpl.positions - generic.positions[j], axis=1)
+            return int(np.argmin(d))
+        if j not in new_of:
+            new_of[j] = len(positions)
+            positions.append(generic.positions[j])
+        return new_of[j]
+
+    branch_joints: list[list[int]] = []
+    for b, chain in enumerate(generic.branch_joints):
+        if b in tpl.branch_chain:
+            branch_joints.append(list(tpl.chains[tpl.branch_chain[b]]))
+            continue
+        if chain[0] in claimed_joint and chain[-1] in claimed_joint:
+            branch_joints.append([])  # a parallel copy of a claimed branch
+            continue
+        new = [mapped(j) for j in chain]
+        edges += [(a, z) for a, z in zip(new[:-1], new[1:], strict=True) if a != z]
+        branch_joints.append(new)
+    node_joint = {n: new_of[j] for n, j in generic.node_joint.items() if j in new_of}
+    roles = {i: tpl.bones[i] for i in range(k)}
+    return _Joints(np.array(positions, np.float64), edges, branch_joints, node_joint), roles
+
+
+def _template_names(order: list[int], names: list[str], roles: dict[int, str],
+                    options: PipelineOptions) -> tuple[list[str], dict[str, str]]:
+    """Names of the template joints by ``options.bone_names`` (others keep theirs) and the
+    humanBone -> joint name map."""
+    out = list(names)
+    for i, j in enumerate(order):
+        if j in roles:
+            role = roles[j]
+            out[i] = bone_names.rename(role, biped_template.STANDARD[role][0], options.bone_names)
+    out = _unique(out)
+    humanoid = {roles[j]: out[i] for i, j in enumerate(order)
+                if j in roles and roles[j] not in biped_template.END_BONES}
+    return out, humanoid
 
 
 def _loop_joints(axis: ChordalAxis, curve: CurveSkeleton, node_joint: dict[int, int],

@@ -47,7 +47,8 @@ def up_axis_name(up: Any) -> str:
 
 
 def skeleton_json(skel: Skeleton) -> bytes:
-    """skeleton.json: joints (name, parent, world position), root, up axis, vertex segments."""
+    """skeleton.json: joints (name, parent, world position), root, up axis, body plan, facing,
+    the humanBone or quadruped role maps, vertex segments."""
     joints = [
         {"name": n, "parent": None if p < 0 else skel.names[p], "position": pos}
         for n, p, pos in zip(skel.names, skel.parents.tolist(), skel.positions, strict=True)
@@ -56,5 +57,9 @@ def skeleton_json(skel: Skeleton) -> bytes:
         "joints": joints,
         "root": skel.names[skel.root],
         "up_axis": up_axis_name(skel.up),
+        "classification": skel.classification,
+        "forward": None if skel.forward is None else skel.forward,
+        **({"humanoid": skel.humanoid} if skel.humanoid else {}),
+        **({"quadruped": skel.quadruped} if skel.quadruped else {}),
         "vertex_segments": skel.vertex_joint,
     })

@@ -58,9 +58,10 @@ def test_humanoid_is_left_right_symmetric() -> None:
     rows, cols = linear_sum_assignment(d)
     assert np.median(d[rows, cols]) < 0.03
     names = set(skel.names)
+    assert any(n.endswith("_l") for n in names)
     for n in names:
-        if n.startswith(("arm_l", "leg_l")):
-            assert n.replace("_l", "_r", 1) in names
+        if n.endswith("_l"):
+            assert n[:-2] + "_r" in names
 
 
 def test_quadruped_gets_four_legs_head_and_torso_chain() -> None:
@@ -159,7 +160,7 @@ def test_hands_on_hips_holes_are_cut_into_a_tree_with_a_spine() -> None:
     assert has_spine(skel) and len(leaves(skel)) == 5
     truth = samples.make("akimbo").joints
     for side in ("l", "r"):
-        hand = skel.positions[skel.names.index(f"arm_{side}_end")]
+        hand = skel.positions[skel.names.index(f"hand_end_{side}")]
         assert np.linalg.norm(hand - np.array(truth[f"hand_{side}"])) < 0.12
 
 

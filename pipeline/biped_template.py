@@ -1,0 +1,486 @@
+"""Biped template: VRM 1.0 humanBones placed by anatomy on the lifted axis of a biped.
+
+Input is the curve skeleton of a figure whose torso the chordal axis rebuilt
+(:mod:`autoragdoll.pipeline.biped`: roles pelvis, chest, neck, head, two feet). Joints go
+where riggers put them: hips at the pelvis and the legs' roots, spine joints evenly spaced
+from the hips to the neck, shoulders and upper arms at the arms' roots, elbows and knees at
+the limb's bend (else at the anthropometric share of the limb, Drillis & Contini), wrists at
+the narrowing where the hand begins, ankles where the foot widens out of the shin. The
+character's forward direction comes from the toes, the knee bend and the face; its left is
+``up x forward`` (VRM: facing +Z with +Y up, left is +X).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import networkx as nx
+import numpy as np
+
+from autoragdoll.pipeline.results import F64, ChordalAxis, CurveSkeleton, Mesh
+
+# Shares of a limb's arc length (root -> tip) where a bend may be taken as its middle joint.
+BEND_WINDOW = (0.3, 0.7)
+BEND_MIN_DEG = 25.0  # a turn below this is a straight limb (depth noise bends a little)
+BEND_SPAN = 0.12  # the turn at a point is measured over this share of the limb on each side
+KNEE_SHARE = 0.5  # thigh / (thigh + shank), 0.245 / 0.491 H (ANATOMY.md)
+ELBOW_SHARE = 0.56  # upper arm / (upper arm + forearm), 0.186 / 0.332 H
+WRIST_SHARE = 0.755  # (upper arm + forearm) / whole arm with hand, 0.332 / 0.44 H
+WRIST_WINDOW = (0.62, 0.88)  # where a narrowing may mark the wrist, by share of the arm
+WRIST_NARROW = 0.85  # the narrowing is this thin against the window's median radius
+SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # spine and chest between hips (0) and neck (1)
+HEAD_SHARE = 0.2  # the head joint (skull base) this far from the neck to the head top
+SHOULDER_SHARE = 0.5  # the shoulder joint this far from the spine to the upper arm
+TORSO_WIDTH = (0.55, 0.85)  # the spine's widest radius here: the torso's half width at the arms
+ANKLE_RANGE = (0.02, 0.12)  # ankle heights considered, shares of the height above the ground
+ANKLE_DEFAULT = 0.05  # ankle height when the foot does not widen out of the shin
+FOOT_WIDEN = 1.35  # the foot begins where the slice grows this much longer than the shin
+SHIN_SLICES = (0.12, 0.25)  # heights whose slices measure the shin's length front to back
+SLICES = 48
+LEG_REACH = 2.5  # vertices within this many leg radii (horizontally) belong to a foot
+TOES_MIN = 1.5  # a foot longer than this many leg radii ahead of the ankle has toes
+BALL_SHARE = 0.65  # the toe joint (ball) this far from the ankle to the toe tip
+TOE_LEVEL = 0.35  # toe joints at this share of the ankle's height above the ground
+MIN_ARM = 0.12  # an arm reaches at least this share of the height from the chest
+
+REQUIRED = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
+            "rightUpperLeg", "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm",
+            "leftHand", "rightUpperArm", "rightLowerArm", "rightHand")
+# humanBone (or end joint) -> the "standard" joint name and its parent humanBone.
+STANDARD: dict[str, tuple[str, str | None]] = {
+    "hips": ("pelvis", None), "spine": ("spine", "hips"), "chest": ("chest", "spine"),
+    "neck": ("neck", "chest"), "head": ("head", "neck"), "headEnd": ("head_end", "head"),
+    **{f"{side}{bone}": (f"{name}_{s}", None if parent is None else f"{side}{parent}")
+       for side, s in (("left", "l"), ("right", "r"))
+       for bone, (name, parent) in {
+           "Shoulder": ("shoulder", None), "UpperArm": ("upper_arm", "Shoulder"),
+           "LowerArm": ("forearm", "UpperArm"), "Hand": ("hand", "LowerArm"),
+           "HandEnd": ("hand_end", "Hand"), "UpperLeg": ("thigh", None),
+           "LowerLeg": ("shin", "UpperLeg"), "Foot": ("foot", "LowerLeg"),
+           "Toes": ("toes", "Foot"), "ToesEnd": ("toes_end", "Toes"),
+           "FootEnd": ("foot_end", "Foot")}.items()},
+}
+END_BONES = frozenset(b for b in STANDARD if b.endswith("End"))
+
+
+@dataclass(frozen=True, slots=True)
+class Template:
+    """Placed template joints and what they claim of the curve skeleton.
+
+    bones : humanBone (or end joint, "...End") names, in parent-first order
+    positions : (k, 3) float64, one per bone
+    parents : (k,) int64 into ``bones``, -1 for the hips
+    chains : limb name -> bone indices from the limb's parent joint to its tip
+    branch_chain : curve branch index -> limb name, for every branch the template claims
+    claimed_nodes : curve nodes the template replaces
+    forward : (3,) float64, unit, horizontal
+    evidence : forward cues and confidence, for diagnostics
+    """
+
+    bones: tuple[str, ...]
+    positions: F64
+    parents: np.ndarray
+    chains: dict[str, list[int]]
+    branch_chain: dict[int, str]
+    claimed_nodes: frozenset[int]
+    forward: F64
+    evidence: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class _Path:
+    """A dense polyline over the curve skeleton with its branches and nodes."""
+
+    points: F64
+    radius: F64
+    branches: list[int]
+    nodes: list[int]
+    node_index: list[int]  # index in ``points`` of each node
+
+    def after_root(self) -> _Path:
+        """The part from the second node on (a limb without its link to the torso)."""
+        i = self.node_index[1] if len(self.node_index) > 1 else 0
+        if i >= len(self.points) - 1:
+            i = 0
+        return _Path(self.points[i:], self.radius[i:], self.branches, self.nodes,
+                     [max(0, k - i) for k in self.node_index])
+
+    @property
+    def arc(self) -> F64:
+        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(seg)])
+
+    def at(self, s: float) -> F64:
+        """Point at arc length ``s`` (clamped)."""
+        arc = self.arc
+        return np.array([np.interp(s, arc, self.points[:, k]) for k in range(3)])
+
+
+def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | None:
+    """The biped template on ``curve``, or None when the axis found no biped torso or the
+    figure lacks two arms and two legs."""
+    roles = {r: n for n, r in enumerate(axis.node_role) if r}
+    if not {"pelvis", "chest", "neck", "head", "foot_l", "foot_r"} <= set(roles):
+        return None
+    g = _curve_graph(curve)
+    up = np.asarray(mesh.up, np.float64)
+    verts = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.rig_mask, bool)]
+    if len(verts) == 0:
+        verts = np.asarray(mesh.vertices, np.float64)
+    heights = verts @ up
+    ground, height = float(heights.min()), float(np.ptp(heights))
+    try:
+        spine = _path(g, curve, roles["pelvis"], roles["neck"])
+        head = _path(g, curve, roles["neck"], roles["head"])
+        legs = [_path(g, curve, roles["pelvis"], roles[f]) for f in ("foot_l", "foot_r")]
+    except nx.NetworkXNoPath:
+        return None
+    arms = _arms(g, curve, roles, spine, head, legs, up, height)
+    if arms is None:
+        return None
+    lateral = _horizontal(legs[0].after_root().points[0] - legs[1].after_root().points[0], up)
+    arm_lat = _horizontal(arms[0].points[-1] - arms[1].points[-1], up)
+    if lateral @ arm_lat < 0:
+        arm_lat = -arm_lat
+    lateral = _unit(lateral + arm_lat)
+    across = _unit(np.cross(up, lateral))  # forward up to sign
+    leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
+    placed = [_place_leg(lg, verts, up, across, ground, height, leg_r) for lg in legs]
+    forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
+    left = _unit(np.cross(up, forward))
+    order_legs = sorted(range(2), key=lambda i: -float((legs[i].points[-1]) @ left))
+    order_arms = sorted(range(2), key=lambda i: -float(arms[i].points[-1] @ left))
+    evidence["left_axis"] = left
+    return _assemble(spine, head, [legs[i] for i in order_legs],
+                     [placed[i] for i in order_legs], [arms[i] for i in order_arms],
+                     forward, up, height, ground, verts, evidence)
+
+
+# ----------------------------------------------------------------------------- curve paths
+
+
+def _curve_graph(curve: CurveSkeleton) -> nx.Graph:
+    g = nx.Graph()
+    g.add_nodes_from(range(len(curve.nodes)))
+    for b, (a, z) in enumerate(curve.branch_nodes.tolist()):
+        length = float(np.linalg.norm(np.diff(curve.branches[b], axis=0), axis=1).sum())
+        if not g.has_edge(a, z) or g.edges[a, z]["length"] > length:
+            g.add_edge(a, z, branch=b, length=length)
+    return g
+
+
+def _path(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> _Path:
+    """Dense polyline from node ``a`` to node ``z`` along the tree."""
+    nodes = nx.shortest_path(g, a, z, weight="length")
+    pts: list[F64] = [np.asarray(curve.nodes[a], np.float64)[None]]
+    rad: list[F64] = []
+    branches = []
+    node_index = [0]
+    for u, v in zip(nodes[:-1], nodes[1:], strict=True):
+        b = int(g.edges[u, v]["branch"])
+        p = np.asarray(curve.branches[b], np.float64)
+        r = np.asarray(curve.branch_radius[b], np.float64)
+        if int(curve.branch_nodes[b, 0]) != u:
+            p, r = p[::-1], r[::-1]
+        pts.append(p[1:])
+        rad.append(r if not rad else r[1:])
+        branches.append(b)
+        node_index.append(node_index[-1] + len(p) - 1)
+    points = np.vstack(pts)
+    radius = np.concatenate(rad) if rad else np.zeros(1)
+    if len(radius) != len(points):
+        radius = np.interp(np.linspace(0, 1, len(points)), np.linspace(0, 1, len(radius)), radius)
+    return _Path(points, radius, branches, nodes, node_index)
+
+
+def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: _Path, head: _Path,
+          legs: list[_Path], up: F64, height: float) -> list[_Path] | None:
+    """The longest limb on each side hanging from the chest or the neck."""
+    used = set(spine.nodes) | set(head.nodes) | {n for lg in legs for n in lg.nodes}
+    lateral = _horizontal(legs[0].points[-1] - legs[1].points[-1], up)
+    cands: list[tuple[float, _Path]] = []
+    for base in ("chest", "neck"):
+        b = roles[base]
+        for nb in g.neighbors(b):
+            if nb in used:
+                continue
+            sub = g.subgraph(_side_component(g, b, nb)).copy()
+            sub.add_edge(b, nb, **g.edges[b, nb])
+            dist = nx.single_source_dijkstra_path_length(sub, b, weight="length")
+            tip = max(dist, key=lambda n: (dist[n], -n))
+            p = _path(g, curve, b, tip)
+            if p.arc[-1] >= MIN_ARM * height:
+                cands.append((float(p.arc[-1]), p))
+    best: dict[bool, tuple[float, _Path]] = {}
+    mid = spine.points[-1]
+    for length, p in cands:
+        side = bool((p.points[-1] - mid) @ lateral > 0)
+        if side not in best or length > best[side][0]:
+            best[side] = (length, p)
+    if len(best) < 2:
+        return None
+    return [best[True][1], best[False][1]]
+
+
+def _side_component(g: nx.Graph, base: int, first: int) -> set[int]:
+    """Nodes reachable from ``first`` without passing ``base``."""
+    h = g.copy()
+    h.remove_node(base)
+    return set(nx.node_connected_component(h, first))
+
+
+# ----------------------------------------------------------------------------- placement
+
+
+@dataclass(frozen=True, slots=True)
+class _Leg:
+    thigh: F64
+    knee: F64
+    ankle: F64
+    tip: F64  # the leg axis's lowest end
+    foot_points: F64  # (m, 3) mesh vertices of the foot
+
+
+def _place_leg(leg: _Path, verts: F64, up: F64, across: F64, ground: float, height: float,
+               leg_r: float) -> _Leg:
+    """Hip, knee and ankle of one leg, and the foot's vertices below the ankle."""
+    limb = leg.after_root()
+    thigh = limb.points[0]
+    tip = limb.points[-1]
+    near = np.linalg.norm(_horizontal(verts - tip, up), axis=1) <= LEG_REACH * leg_r + 1e-12
+    foot_v = verts[near & (verts @ up <= ground + SHIN_SLICES[1] * height)]
+    ankle_h = _ankle_height(foot_v, up, across, ground, height)
+    ankle = _point_at_height(limb, ground + ankle_h, up)
+    knee = _middle(limb, 0.0, _arc_at(limb, ankle), KNEE_SHARE)
+    below = foot_v[foot_v @ up <= ground + ankle_h + 1e-12] if len(foot_v) else foot_v
+    return _Leg(thigh, knee, ankle, tip, below)
+
+
+def _ankle_height(foot_v: F64, up: F64, across: F64, ground: float, height: float) -> float:
+    """Height above the ground where the foot widens out of the shin (front-to-back length
+    of horizontal slices), clamped to ANKLE_RANGE; ANKLE_DEFAULT if it never does."""
+    if len(foot_v) < 8:
+        return ANKLE_DEFAULT * height
+    h = (foot_v @ up - ground) / max(height, 1e-12)
+    f = foot_v @ across
+    edges = np.linspace(0.0, SHIN_SLICES[1], SLICES + 1)
+    length = np.full(SLICES, np.nan)
+    for k in range(SLICES):
+        sel = (h >= edges[k]) & (h < edges[k + 1])
+        if sel.sum() >= 2:
+            length[k] = float(np.ptp(f[sel]))
+    mids = 0.5 * (edges[:-1] + edges[1:])
+    shin = length[(mids >= SHIN_SLICES[0]) & np.isfinite(length)]
+    if len(shin) == 0:
+        return ANKLE_DEFAULT * height
+    ref = float(np.median(shin))
+    wide = np.isfinite(length) & (length > FOOT_WIDEN * ref)
+    k = 0
+    while k < SLICES and (wide[k] or not np.isfinite(length[k])) and mids[k] <= ANKLE_RANGE[1]:
+        k += 1
+    if k == 0 or k >= SLICES or mids[k] > ANKLE_RANGE[1]:
+        return ANKLE_DEFAULT * height  # no widening, or a boot as wide as the whole zone
+    share = float(np.clip(edges[k], ANKLE_RANGE[0], ANKLE_RANGE[1]))
+    return share * height
+
+
+def _point_at_height(path: _Path, target: float, up: F64) -> F64:
+    """The last point of ``path`` (root -> tip) at or above height ``target``."""
+    h = path.points @ up
+    above = np.flatnonzero(h >= target)
+    if len(above) == 0:
+        return np.asarray(path.points[0], np.float64)
+    i = int(above[-1])
+    if i + 1 >= len(path.points):
+        return np.asarray(path.points[i], np.float64)
+    a, b = path.points[i], path.points[i + 1]
+    t = (h[i] - target) / max(h[i] - h[i + 1], 1e-12)
+    return np.asarray(a + np.clip(t, 0.0, 1.0) * (b - a), np.float64)
+
+
+def _arc_at(path: _Path, p: F64) -> float:
+    """Arc length of the path point nearest ``p``."""
+    return float(path.arc[int(np.argmin(np.linalg.norm(path.points - p, axis=1)))])
+
+
+def _middle(path: _Path, s0: float, s1: float, share: float) -> F64:
+    """The middle joint between arc lengths s0 and s1: the sharpest bend in BEND_WINDOW when
+    it turns more than BEND_MIN_DEG, else the point at ``share`` of the way."""
+    arc = path.arc
+    span = s1 - s0
+    if span <= 0:
+        return path.at(s0)
+    win = np.flatnonzero((arc >= s0 + BEND_WINDOW[0] * span) & (arc <= s0 + BEND_WINDOW[1] * span))
+    best, best_turn = None, np.deg2rad(BEND_MIN_DEG)
+    for i in win:
+        a = path.at(arc[i] - BEND_SPAN * span)
+        b = path.at(arc[i] + BEND_SPAN * span)
+        u, v = path.points[i] - a, b - path.points[i]
+        nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+        if nu < 1e-12 or nv < 1e-12:
+            continue
+        turn = float(np.arccos(np.clip(u @ v / (nu * nv), -1.0, 1.0)))
+        if turn > best_turn:
+            best, best_turn = i, turn
+    if best is not None:
+        return np.asarray(path.points[best], np.float64)
+    return path.at(s0 + share * span)
+
+
+def _place_arm(arm: _Path, chest: F64, half_width: float, up: F64) -> dict[str, F64]:
+    """Shoulder, upper arm, elbow, wrist and hand tip of one arm (``arm`` runs chest -> tip):
+    the upper arm where the arm's axis leaves the torso's half width, else at its root."""
+    limb = arm.after_root()
+    out = np.linalg.norm(_horizontal(arm.points - chest, up), axis=1) >= half_width
+    first = int(np.argmax(out)) if out.any() else -1
+    if 0 <= first < len(arm.points) - 2:
+        limb = _Path(arm.points[first:], arm.radius[first:], arm.branches, arm.nodes, [0])
+    upper = limb.points[0]
+    arc = limb.arc
+    length = float(arc[-1])
+    win = np.flatnonzero((arc >= WRIST_WINDOW[0] * length) & (arc <= WRIST_WINDOW[1] * length))
+    s_wrist = WRIST_SHARE * length
+    if len(win) >= 3:
+        r = limb.radius[win]
+        k = int(np.argmin(r))
+        if r[k] <= WRIST_NARROW * float(np.median(r)):
+            s_wrist = float(arc[win[k]])
+    wrist = limb.at(s_wrist)
+    elbow = _middle(limb, 0.0, s_wrist, ELBOW_SHARE)
+    shoulder = chest + SHOULDER_SHARE * (upper - chest)
+    return {"Shoulder": shoulder, "UpperArm": upper, "LowerArm": elbow, "Hand": wrist,
+            "HandEnd": limb.points[-1]}
+
+
+# ----------------------------------------------------------------------------- facing
+
+
+def _forward(legs: list[_Leg], leg_paths: list[_Path], head: _Path, verts: F64, up: F64,
+             across: F64, height: float, roles: dict[str, int],
+             curve: CurveSkeleton) -> tuple[F64, dict[str, Any]]:
+    """The character's forward (``+across`` or ``-across``) and the evidence: toes reach
+    ahead of the ankles, knees bend forward, the face stands out ahead of the neck."""
+    toes = 0.0
+    for lg in legs:
+        if len(lg.foot_points):
+            f = (lg.foot_points - lg.ankle) @ across
+            toes += float(f.max() + f.min())
+    knees = 0.0
+    for lg in legs:
+        line = lg.ankle - lg.thigh
+        t = float(np.clip((lg.knee - lg.thigh) @ line / max(line @ line, 1e-24), 0.0, 1.0))
+        knees += float((lg.knee - (lg.thigh + t * line)) @ across)
+    neck = head.points[0]
+    top = head.points[-1]
+    hv = verts[(verts @ up >= neck @ up) & (verts @ up <= top @ up)]
+    face = 0.0
+    if len(hv):
+        f = (hv - neck) @ across
+        face = float(f.max() + f.min())
+    cues = {"toes": toes / (2 * height), "knees": knees / (2 * height), "face": face / height}
+    weights = {"toes": 1.0, "knees": 0.5, "face": 0.5}
+    score = sum(weights[k] * v for k, v in cues.items())
+    total = sum(weights[k] * abs(v) for k, v in cues.items())
+    sign = 1.0 if score >= 0 else -1.0
+    agree = sum(1 for v in cues.values() if v * sign > 0)
+    confidence = 0.0 if total <= 0 else abs(score) / total
+    forward = sign * across
+    return forward, {"cues": cues, "agreeing_cues": agree, "confidence": confidence}
+
+
+# ----------------------------------------------------------------------------- assembly
+
+
+def _assemble(spine: _Path, head: _Path, legs: list[_Path], placed: list[_Leg],
+              arms: list[_Path], forward: F64, up: F64, height: float, ground: float,
+              verts: F64, evidence: dict[str, Any]) -> Template:
+    """Template joints in parent-first order, with the branches each limb claims."""
+    pos: dict[str, F64] = {}
+    length = float(spine.arc[-1])
+    pos["hips"] = spine.points[0]
+    pos["spine"] = spine.at(SPINE_SHARES[0] * length)
+    pos["chest"] = spine.at(SPINE_SHARES[1] * length)
+    pos["neck"] = spine.points[-1]
+    rise = float((head.points[-1] - pos["neck"]) @ up)  # the head stands on the neck: a
+    pos["head"] = pos["neck"] + HEAD_SHARE * rise * up  # boxy head's leaf may be a corner
+    pos["headEnd"] = pos["neck"] + rise * up
+    half_width = float(np.max(spine.radius[(spine.arc >= TORSO_WIDTH[0] * length)
+                                              & (spine.arc <= TORSO_WIDTH[1] * length)]))
+    for side, arm in zip(("left", "right"), arms, strict=True):
+        for bone, p in _place_arm(arm, pos["chest"], half_width, up).items():
+            pos[side + bone] = p
+    leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
+    for side, lg in zip(("left", "right"), placed, strict=True):
+        pos[side + "UpperLeg"] = lg.thigh
+        pos[side + "LowerLeg"] = lg.knee
+        pos[side + "Foot"] = lg.ankle
+        toe, end = _toes(lg, forward, up, ground, leg_r)
+        if toe is not None:
+            pos[side + "Toes"] = toe
+            pos[side + "ToesEnd"] = end
+        else:
+            pos[side + "FootEnd"] = end
+    bones = [b for b in STANDARD if b in pos]
+    index = {b: i for i, b in enumerate(bones)}
+    parents = np.array([-1 if b == "hips" else index[_parent(b)] for b in bones], np.int64)
+    chains = {
+        "spine": ["hips", "spine", "chest", "neck"], "head": ["neck", "head", "headEnd"],
+        **{f"{s}_arm": ["chest", f"{s}Shoulder", f"{s}UpperArm", f"{s}LowerArm", f"{s}Hand",
+                        f"{s}HandEnd"] for s in ("left", "right")},
+        **{f"{s}_leg": ["hips", f"{s}UpperLeg", f"{s}LowerLeg", f"{s}Foot",
+                        *((f"{s}Toes", f"{s}ToesEnd") if f"{s}Toes" in pos else
+                          (f"{s}FootEnd",))] for s in ("left", "right")},
+    }
+    branch_chain: dict[int, str] = {}
+    claimed: set[int] = set()
+    for name, path in (("spine", spine), ("head", head), ("left_arm", arms[0]),
+                       ("right_arm", arms[1]), ("left_leg", legs[0]), ("right_leg", legs[1])):
+        for b in path.branches:
+            branch_chain.setdefault(b, name)
+        claimed |= set(path.nodes)
+    return Template(
+        bones=tuple(bones), positions=np.array([pos[b] for b in bones], np.float64),
+        parents=parents, chains={k: [index[b] for b in v] for k, v in chains.items()},
+        branch_chain=branch_chain, claimed_nodes=frozenset(claimed),
+        forward=np.asarray(forward, np.float64), evidence=evidence,
+    )
+
+
+def _parent(bone: str) -> str:
+    parent = STANDARD[bone][1]
+    if parent is not None:
+        return parent
+    return "chest" if bone.endswith("Shoulder") else "hips"
+
+
+def _toes(leg: _Leg, forward: F64, up: F64, ground: float, leg_r: float) -> tuple[F64 | None, F64]:
+    """The toe joint (ball of the foot) and the toe tip, or (None, foot tip) for a foot that
+    does not reach ahead of the ankle."""
+    pts = leg.foot_points
+    if len(pts) == 0:
+        return None, leg.tip
+    f = (pts - leg.ankle) @ forward
+    tip = pts[int(np.argmax(f))]
+    reach = float(f.max())
+    if reach < TOES_MIN * leg_r:
+        return None, leg.tip
+    ankle_h = float(leg.ankle @ up) - ground
+    level = ground + TOE_LEVEL * ankle_h
+    ahead = leg.ankle + _horizontal(tip - leg.ankle, up)
+    ball = leg.ankle + BALL_SHARE * (ahead - leg.ankle)
+    ball = ball + (level - float(ball @ up)) * up
+    end = ahead + (level - float(ahead @ up)) * up
+    return ball, end
+
+
+def _horizontal(v: F64, up: F64) -> F64:
+    v = np.asarray(v, np.float64)
+    if v.ndim == 1:
+        return np.asarray(v - (v @ up) * up, np.float64)
+    return np.asarray(v - (v @ up)[:, None] * up[None], np.float64)
+
+
+def _unit(v: F64) -> F64:
+    n = float(np.linalg.norm(v))
+    return np.asarray(v / n if n > 1e-12 else np.array([1.0, 0.0, 0.0]), np.float64)

@@ -1,0 +1,50 @@
+"""Joint names by naming standard: ours ("standard"), VRM 1.0 humanBones, Mixamo, Unreal.
+
+Template joints are keyed by their role: a VRM humanBone ("hips", "leftUpperArm"), an end
+joint ("headEnd", "leftHandEnd", "leftToesEnd", "leftFootEnd"), or a quadruped role
+(:data:`autoragdoll.pipeline.quadruped_template.ROLES`). Joints with no role (extra limbs:
+tails on a biped, ears, props) keep their standard names under every scheme.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+BoneNames = Literal["standard", "vrm", "mixamo", "unreal"]
+MIXAMO_PREFIX = "mixamorig:"
+
+_SIDES = (("left", "Left", "l"), ("right", "Right", "r"))
+_MIXAMO_LIMBS = {"Shoulder": "Shoulder", "UpperArm": "Arm", "LowerArm": "ForeArm",
+                 "Hand": "Hand", "HandEnd": "Hand_End", "UpperLeg": "UpLeg",
+                 "LowerLeg": "Leg", "Foot": "Foot", "Toes": "ToeBase", "ToesEnd": "Toe_End",
+                 "FootEnd": "Foot_End"}
+_UNREAL_LIMBS = {"Shoulder": "clavicle", "UpperArm": "upperarm", "LowerArm": "lowerarm",
+                 "Hand": "hand", "HandEnd": "hand_end", "UpperLeg": "thigh",
+                 "LowerLeg": "calf", "Foot": "foot", "Toes": "ball", "ToesEnd": "ball_end",
+                 "FootEnd": "foot_end"}
+MIXAMO: dict[str, str] = {
+    "hips": "Hips", "spine": "Spine", "chest": "Spine1", "upperChest": "Spine2",
+    "neck": "Neck", "head": "Head", "headEnd": "HeadTop_End",
+    **{f"{side}{k}": f"{cap}{v}" for side, cap, _ in _SIDES for k, v in _MIXAMO_LIMBS.items()},
+}
+UNREAL: dict[str, str] = {
+    "hips": "pelvis", "spine": "spine_01", "chest": "spine_02", "upperChest": "spine_03",
+    "neck": "neck_01", "head": "head", "headEnd": "head_end",
+    **{f"{side}{k}": f"{v}_{s}" for side, _, s in _SIDES for k, v in _UNREAL_LIMBS.items()},
+}
+
+
+def rename(role: str, standard: str, scheme: BoneNames) -> str:
+    """The name of the joint with template ``role`` (and standard name ``standard``)."""
+    if scheme == "standard":
+        return standard
+    if scheme == "vrm":
+        return role
+    if scheme == "mixamo":
+        return MIXAMO_PREFIX + MIXAMO.get(role, _camel(role))
+    return UNREAL.get(role, standard)
+
+
+def _camel(role: str) -> str:
+    """Mixamo-style capitalised name for a role Mixamo does not define (quadruped roles)."""
+    return "".join(part[:1].upper() + part[1:] for part in role.split("_"))
