@@ -1,0 +1,153 @@
+"""Body plan, biped template, facing and bone names on procedural figures (geometry only)."""
+
+from __future__ import annotations
+
+import functools
+import io
+import json
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pygltflib
+import pytest
+from scipy.spatial.transform import Rotation
+
+from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.biped_template import REQUIRED
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import run_pipeline
+from autoragdoll.pipeline.results import Mesh, PipelineResult, frozen_array
+
+
+@functools.cache
+def _run(name: str, bone_names: str = "standard") -> PipelineResult:
+    return run_pipeline(samples.to_mesh(samples.make(name)), PipelineOptions(bone_names=bone_names))
+
+
+def _moved(mesh: Mesh, rot: np.ndarray, scale: float) -> Mesh:
+    return Mesh(
+        vertices=frozen_array(mesh.vertices @ rot.T * scale + np.array([0.3, -2.0, 5.0])),
+        faces=mesh.faces, normals=frozen_array(mesh.normals @ rot.T), uv=None, color=None,
+        component=mesh.component, rig_mask=mesh.rig_mask, up=frozen_array(rot @ mesh.up),
+        source_format=mesh.source_format, watertight=mesh.watertight,
+    )
+
+
+def _joint(res: PipelineResult, bone: str) -> np.ndarray:
+    skel = res.skeleton
+    return np.asarray(skel.positions[skel.names.index(skel.humanoid[bone])])
+
+
+@pytest.mark.parametrize(("name", "kind"), [("humanoid", "biped"), ("akimbo", "biped"),
+                                            ("quadruped", "quadruped"), ("octopus", "other")])
+def test_classification_with_evidence(name: str, kind: str) -> None:
+    skel = _run(name).skeleton
+    assert skel.classification == kind
+    ev = skel.diagnostics["classification"]
+    assert ev["kind"] == kind
+    assert {"limbs", "limb_lengths", "upright_ratio", "ground_contacts"} <= set(ev)
+    if kind == "biped":
+        assert ev["ground_contacts"] == 2 and ev["limbs"] >= 5 - 1
+    if kind == "quadruped":
+        assert ev["ground_contacts"] == 4 and ev["upright_ratio"] < 1.0
+
+
+def test_biped_has_every_required_vrm_bone_in_a_valid_hierarchy() -> None:
+    skel = _run("humanoid").skeleton
+    assert set(REQUIRED) <= set(skel.humanoid)
+    assert {"chest", "neck", "leftShoulder", "rightShoulder", "leftToes", "rightToes"} <= set(skel.humanoid)
+    index = {n: i for i, n in enumerate(skel.names)}
+
+    def ancestors(bone: str) -> set[str]:
+        out, j = set(), int(skel.parents[index[skel.humanoid[bone]]])
+        while j >= 0:
+            out.add(skel.names[j])
+            j = int(skel.parents[j])
+        return out
+
+    h = skel.humanoid
+    for chain in (["hips", "spine", "chest", "neck", "head"],
+                  ["hips", "leftUpperLeg", "leftLowerLeg", "leftFoot", "leftToes"],
+                  ["chest", "rightShoulder", "rightUpperArm", "rightLowerArm", "rightHand"]):
+        for a, b in zip(chain[:-1], chain[1:], strict=True):
+            assert h[a] in ancestors(b), (a, b)
+
+
+def test_biped_joints_sit_at_the_figures_anatomy() -> None:
+    """Elbows, knees, wrists, ankles, hips and shoulders near the sample's true joints."""
+    res = _run("humanoid")
+    truth = samples.make("humanoid").joints
+    pairs = {"leftUpperArm": "shoulder_l", "leftLowerArm": "elbow_l", "leftHand": "wrist_l",
+             "rightLowerArm": "elbow_r", "leftUpperLeg": "hip_l", "leftLowerLeg": "knee_l",
+             "leftFoot": "ankle_l", "rightLowerLeg": "knee_r", "rightFoot": "ankle_r",
+             "neck": "neck"}
+    errs = {b: float(np.linalg.norm(_joint(res, b) - np.array(truth[t]))) for b, t in pairs.items()}
+    assert max(errs.values()) < 0.1, errs  # 1.75 m figure: within 10 cm
+    assert float(np.mean(list(errs.values()))) < 0.05, errs
+    # the spine's joints are evenly spaced from the hips to the neck
+    s = [np.linalg.norm(_joint(res, a) - _joint(res, b)) for a, b in
+         (("hips", "spine"), ("spine", "chest"), ("chest", "neck"))]
+    assert max(s) < 1.2 * min(s)
+
+
+def test_forward_and_the_characters_own_left() -> None:
+    """The sample faces +Z (toes ahead) with its *_l limbs at +x: left is up x forward."""
+    res = _run("humanoid")
+    skel = res.skeleton
+    assert skel.forward is not None
+    assert skel.forward @ np.array([0.0, 0.0, 1.0]) > 0.95
+    assert skel.diagnostics["forward"]["confidence"] > 0.5
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        for bone in ("Hand", "Foot", "UpperArm", "UpperLeg"):
+            assert sign * _joint(res, side + bone)[0] > 0.03, side + bone
+    doc = json.loads(res.artifacts["skeleton.json"])
+    assert doc["classification"] == "biped"
+    assert np.allclose(doc["forward"], skel.forward, atol=1e-5)
+    assert doc["humanoid"] == skel.humanoid
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_biped_is_stable_under_rotation_and_scale(seed: int) -> None:
+    base = _run("humanoid")
+    rot = Rotation.random(random_state=seed).as_matrix()
+    moved = run_pipeline(_moved(base.mesh, rot, 2.5), PipelineOptions())
+    skel = moved.skeleton
+    assert skel.classification == "biped"
+    assert skel.forward is not None and skel.forward @ (rot @ base.skeleton.forward) > 0.95
+    for bone in ("leftHand", "rightFoot", "leftLowerLeg", "head"):
+        want = rot @ _joint(base, bone) * 2.5 + np.array([0.3, -2.0, 5.0])
+        assert np.linalg.norm(_joint(moved, bone) - want) < 0.05 * 2.5 * 1.75, bone
+
+
+def test_mirrored_figure_keeps_its_own_left() -> None:
+    """Seen from behind (the tied second view of a symmetric figure) or turned around, the
+    figure's left hand is still the one on its left."""
+    base = _run("humanoid")
+    rot = Rotation.from_euler("y", 180, degrees=True).as_matrix()
+    turned = run_pipeline(_moved(base.mesh, rot, 1.0), PipelineOptions())
+    assert turned.skeleton.forward is not None
+    assert turned.skeleton.forward @ np.array([0.0, 0.0, -1.0]) > 0.95
+    assert _joint(turned, "leftHand")[0] < -0.3  # the figure's left is now at -x
+
+
+@pytest.mark.parametrize(("scheme", "hips", "thigh"), [
+    ("standard", "pelvis", "thigh_l"), ("vrm", "hips", "leftUpperLeg"),
+    ("mixamo", "mixamorig:Hips", "mixamorig:LeftUpLeg"), ("unreal", "pelvis", "thigh_l"),
+])
+def test_bone_names_reach_every_artifact(scheme: str, hips: str, thigh: str) -> None:
+    res = _run("humanoid", scheme)
+    skel = res.skeleton
+    assert skel.names[skel.root] == hips
+    assert skel.humanoid["leftUpperLeg"] == thigh and skel.humanoid["hips"] == hips
+    if scheme == "unreal":
+        assert skel.humanoid["spine"] == "spine_01" and skel.humanoid["leftLowerLeg"] == "calf_l"
+    doc = json.loads(res.artifacts["skeleton.json"])
+    assert {j["name"] for j in doc["joints"]} == set(skel.names)
+    glb = pygltflib.GLTF2.load_from_bytes(res.artifacts["rigged.glb"])
+    nodes = {n.name for n in glb.nodes}
+    assert {hips, thigh} <= nodes
+    bones = {b["bone"] for b in json.loads(res.artifacts["ragdoll.json"])["bodies"]}
+    assert bones <= set(skel.names) and hips in bones
+    xml = ET.parse(io.BytesIO(res.artifacts["ragdoll.xml"])).getroot()
+    names = {e.get("name") for e in xml.iter("body")}
+    assert any(n and thigh in n for n in names)
