@@ -76,6 +76,9 @@ class Template:
     claimed_nodes : curve nodes the template replaces
     forward : (3,) float64, unit, horizontal
     evidence : forward cues and confidence, for diagnostics
+    standard : the "standard" joint name of each bone
+    ends : bones that are tips (no humanBone or role of their own in the maps)
+    kind : "biped" or "quadruped"
     """
 
     bones: tuple[str, ...]
@@ -86,10 +89,13 @@ class Template:
     claimed_nodes: frozenset[int]
     forward: F64
     evidence: dict[str, Any] = field(default_factory=dict)
+    standard: tuple[str, ...] = ()
+    ends: frozenset[str] = frozenset()
+    kind: str = "biped"
 
 
 @dataclass(slots=True)
-class _Path:
+class LimbPath:
     """A dense polyline over the curve skeleton with its branches and nodes."""
 
     points: F64
@@ -98,12 +104,12 @@ class _Path:
     nodes: list[int]
     node_index: list[int]  # index in ``points`` of each node
 
-    def after_root(self) -> _Path:
+    def after_root(self) -> LimbPath:
         """The part from the second node on (a limb without its link to the torso)."""
         i = self.node_index[1] if len(self.node_index) > 1 else 0
         if i >= len(self.points) - 1:
             i = 0
-        return _Path(self.points[i:], self.radius[i:], self.branches, self.nodes,
+        return LimbPath(self.points[i:], self.radius[i:], self.branches, self.nodes,
                      [max(0, k - i) for k in self.node_index])
 
     @property
@@ -123,7 +129,7 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     roles = {r: n for n, r in enumerate(axis.node_role) if r}
     if not {"pelvis", "chest", "neck", "head", "foot_l", "foot_r"} <= set(roles):
         return None
-    g = _curve_graph(curve)
+    g = curve_graph(curve)
     up = np.asarray(mesh.up, np.float64)
     verts = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.rig_mask, bool)]
     if len(verts) == 0:
@@ -131,24 +137,24 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     heights = verts @ up
     ground, height = float(heights.min()), float(np.ptp(heights))
     try:
-        spine = _path(g, curve, roles["pelvis"], roles["neck"])
-        head = _path(g, curve, roles["neck"], roles["head"])
-        legs = [_path(g, curve, roles["pelvis"], roles[f]) for f in ("foot_l", "foot_r")]
+        spine = limb_path(g, curve, roles["pelvis"], roles["neck"])
+        head = limb_path(g, curve, roles["neck"], roles["head"])
+        legs = [limb_path(g, curve, roles["pelvis"], roles[f]) for f in ("foot_l", "foot_r")]
     except nx.NetworkXNoPath:
         return None
     arms = _arms(g, curve, roles, spine, head, legs, up, height)
     if arms is None:
         return None
-    lateral = _horizontal(legs[0].after_root().points[0] - legs[1].after_root().points[0], up)
-    arm_lat = _horizontal(arms[0].points[-1] - arms[1].points[-1], up)
+    lateral = horizontal(legs[0].after_root().points[0] - legs[1].after_root().points[0], up)
+    arm_lat = horizontal(arms[0].points[-1] - arms[1].points[-1], up)
     if lateral @ arm_lat < 0:
         arm_lat = -arm_lat
-    lateral = _unit(lateral + arm_lat)
-    across = _unit(np.cross(up, lateral))  # forward up to sign
+    lateral = unit(lateral + arm_lat)
+    across = unit(np.cross(up, lateral))  # forward up to sign
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     placed = [_place_leg(lg, verts, up, across, ground, height, leg_r) for lg in legs]
     forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
-    left = _unit(np.cross(up, forward))
+    left = unit(np.cross(up, forward))
     order_legs = sorted(range(2), key=lambda i: -float((legs[i].points[-1]) @ left))
     order_arms = sorted(range(2), key=lambda i: -float(arms[i].points[-1] @ left))
     evidence["left_axis"] = left
@@ -160,7 +166,7 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
 # ----------------------------------------------------------------------------- curve paths
 
 
-def _curve_graph(curve: CurveSkeleton) -> nx.Graph:
+def curve_graph(curve: CurveSkeleton) -> nx.Graph:
     g = nx.Graph()
     g.add_nodes_from(range(len(curve.nodes)))
     for b, (a, z) in enumerate(curve.branch_nodes.tolist()):
@@ -170,7 +176,7 @@ def _curve_graph(curve: CurveSkeleton) -> nx.Graph:
     return g
 
 
-def _path(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> _Path:
+def limb_path(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> LimbPath:
     """Dense polyline from node ``a`` to node ``z`` along the tree."""
     nodes = nx.shortest_path(g, a, z, weight="length")
     pts: list[F64] = [np.asarray(curve.nodes[a], np.float64)[None]]
@@ -191,15 +197,15 @@ def _path(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> _Path:
     radius = np.concatenate(rad) if rad else np.zeros(1)
     if len(radius) != len(points):
         radius = np.interp(np.linspace(0, 1, len(points)), np.linspace(0, 1, len(radius)), radius)
-    return _Path(points, radius, branches, nodes, node_index)
+    return LimbPath(points, radius, branches, nodes, node_index)
 
 
-def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: _Path, head: _Path,
-          legs: list[_Path], up: F64, height: float) -> list[_Path] | None:
+def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbPath, head: LimbPath,
+          legs: list[LimbPath], up: F64, height: float) -> list[LimbPath] | None:
     """The longest limb on each side hanging from the chest or the neck."""
     used = set(spine.nodes) | set(head.nodes) | {n for lg in legs for n in lg.nodes}
-    lateral = _horizontal(legs[0].points[-1] - legs[1].points[-1], up)
-    cands: list[tuple[float, _Path]] = []
+    lateral = horizontal(legs[0].points[-1] - legs[1].points[-1], up)
+    cands: list[tuple[float, LimbPath]] = []
     for base in ("chest", "neck"):
         b = roles[base]
         for nb in g.neighbors(b):
@@ -209,10 +215,10 @@ def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: _Path
             sub.add_edge(b, nb, **g.edges[b, nb])
             dist = nx.single_source_dijkstra_path_length(sub, b, weight="length")
             tip = max(dist, key=lambda n: (dist[n], -n))
-            p = _path(g, curve, b, tip)
+            p = limb_path(g, curve, b, tip)
             if p.arc[-1] >= MIN_ARM * height:
                 cands.append((float(p.arc[-1]), p))
-    best: dict[bool, tuple[float, _Path]] = {}
+    best: dict[bool, tuple[float, LimbPath]] = {}
     mid = spine.points[-1]
     for length, p in cands:
         side = bool((p.points[-1] - mid) @ lateral > 0)
@@ -242,17 +248,17 @@ class _Leg:
     foot_points: F64  # (m, 3) mesh vertices of the foot
 
 
-def _place_leg(leg: _Path, verts: F64, up: F64, across: F64, ground: float, height: float,
+def _place_leg(leg: LimbPath, verts: F64, up: F64, across: F64, ground: float, height: float,
                leg_r: float) -> _Leg:
     """Hip, knee and ankle of one leg, and the foot's vertices below the ankle."""
     limb = leg.after_root()
     thigh = limb.points[0]
     tip = limb.points[-1]
-    near = np.linalg.norm(_horizontal(verts - tip, up), axis=1) <= LEG_REACH * leg_r + 1e-12
+    near = np.linalg.norm(horizontal(verts - tip, up), axis=1) <= LEG_REACH * leg_r + 1e-12
     foot_v = verts[near & (verts @ up <= ground + SHIN_SLICES[1] * height)]
     ankle_h = _ankle_height(foot_v, up, across, ground, height)
-    ankle = _point_at_height(limb, ground + ankle_h, up)
-    knee = _middle(limb, 0.0, _arc_at(limb, ankle), KNEE_SHARE)
+    ankle = point_at_height(limb, ground + ankle_h, up)
+    knee = middle(limb, 0.0, _arc_at(limb, ankle), KNEE_SHARE)
     below = foot_v[foot_v @ up <= ground + ankle_h + 1e-12] if len(foot_v) else foot_v
     return _Leg(thigh, knee, ankle, tip, below)
 
@@ -285,7 +291,7 @@ def _ankle_height(foot_v: F64, up: F64, across: F64, ground: float, height: floa
     return share * height
 
 
-def _point_at_height(path: _Path, target: float, up: F64) -> F64:
+def point_at_height(path: LimbPath, target: float, up: F64) -> F64:
     """The last point of ``path`` (root -> tip) at or above height ``target``."""
     h = path.points @ up
     above = np.flatnonzero(h >= target)
@@ -299,12 +305,12 @@ def _point_at_height(path: _Path, target: float, up: F64) -> F64:
     return np.asarray(a + np.clip(t, 0.0, 1.0) * (b - a), np.float64)
 
 
-def _arc_at(path: _Path, p: F64) -> float:
+def _arc_at(path: LimbPath, p: F64) -> float:
     """Arc length of the path point nearest ``p``."""
     return float(path.arc[int(np.argmin(np.linalg.norm(path.points - p, axis=1)))])
 
 
-def _middle(path: _Path, s0: float, s1: float, share: float) -> F64:
+def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
     """The middle joint between arc lengths s0 and s1: the sharpest bend in BEND_WINDOW when
     it turns more than BEND_MIN_DEG, else the point at ``share`` of the way."""
     arc = path.arc
@@ -328,14 +334,14 @@ def _middle(path: _Path, s0: float, s1: float, share: float) -> F64:
     return path.at(s0 + share * span)
 
 
-def _place_arm(arm: _Path, chest: F64, half_width: float, up: F64) -> dict[str, F64]:
+def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64) -> dict[str, F64]:
     """Shoulder, upper arm, elbow, wrist and hand tip of one arm (``arm`` runs chest -> tip):
     the upper arm where the arm's axis leaves the torso's half width, else at its root."""
     limb = arm.after_root()
-    out = np.linalg.norm(_horizontal(arm.points - chest, up), axis=1) >= half_width
+    out = np.linalg.norm(horizontal(arm.points - chest, up), axis=1) >= half_width
     first = int(np.argmax(out)) if out.any() else -1
     if 0 <= first < len(arm.points) - 2:
-        limb = _Path(arm.points[first:], arm.radius[first:], arm.branches, arm.nodes, [0])
+        limb = LimbPath(arm.points[first:], arm.radius[first:], arm.branches, arm.nodes, [0])
     upper = limb.points[0]
     arc = limb.arc
     length = float(arc[-1])
@@ -347,7 +353,7 @@ def _place_arm(arm: _Path, chest: F64, half_width: float, up: F64) -> dict[str, 
         if r[k] <= WRIST_NARROW * float(np.median(r)):
             s_wrist = float(arc[win[k]])
     wrist = limb.at(s_wrist)
-    elbow = _middle(limb, 0.0, s_wrist, ELBOW_SHARE)
+    elbow = middle(limb, 0.0, s_wrist, ELBOW_SHARE)
     shoulder = chest + SHOULDER_SHARE * (upper - chest)
     return {"Shoulder": shoulder, "UpperArm": upper, "LowerArm": elbow, "Hand": wrist,
             "HandEnd": limb.points[-1]}
@@ -356,7 +362,7 @@ def _place_arm(arm: _Path, chest: F64, half_width: float, up: F64) -> dict[str, 
 # ----------------------------------------------------------------------------- facing
 
 
-def _forward(legs: list[_Leg], leg_paths: list[_Path], head: _Path, verts: F64, up: F64,
+def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts: F64, up: F64,
              across: F64, height: float, roles: dict[str, int],
              curve: CurveSkeleton) -> tuple[F64, dict[str, Any]]:
     """The character's forward (``+across`` or ``-across``) and the evidence: toes reach
@@ -369,7 +375,7 @@ def _forward(legs: list[_Leg], leg_paths: list[_Path], head: _Path, verts: F64, 
     knees = 0.0
     for lg in legs:
         line = lg.ankle - lg.thigh
-        t = float(np.clip((lg.knee - lg.thigh) @ line / max(line @ line, 1e-24), 0.0, 1.0))
+        t = float(np.clip(float((lg.knee - lg.thigh) @ line) / max(float(line @ line), 1e-24), 0.0, 1.0))
         knees += float((lg.knee - (lg.thigh + t * line)) @ across)
     neck = head.points[0]
     top = head.points[-1]
@@ -392,8 +398,8 @@ def _forward(legs: list[_Leg], leg_paths: list[_Path], head: _Path, verts: F64, 
 # ----------------------------------------------------------------------------- assembly
 
 
-def _assemble(spine: _Path, head: _Path, legs: list[_Path], placed: list[_Leg],
-              arms: list[_Path], forward: F64, up: F64, height: float, ground: float,
+def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: list[_Leg],
+              arms: list[LimbPath], forward: F64, up: F64, height: float, ground: float,
               verts: F64, evidence: dict[str, Any]) -> Template:
     """Template joints in parent-first order, with the branches each limb claims."""
     pos: dict[str, F64] = {}
@@ -444,6 +450,7 @@ def _assemble(spine: _Path, head: _Path, legs: list[_Path], placed: list[_Leg],
         parents=parents, chains={k: [index[b] for b in v] for k, v in chains.items()},
         branch_chain=branch_chain, claimed_nodes=frozenset(claimed),
         forward=np.asarray(forward, np.float64), evidence=evidence,
+        standard=tuple(STANDARD[b][0] for b in bones), ends=END_BONES,
     )
 
 
@@ -467,20 +474,20 @@ def _toes(leg: _Leg, forward: F64, up: F64, ground: float, leg_r: float) -> tupl
         return None, leg.tip
     ankle_h = float(leg.ankle @ up) - ground
     level = ground + TOE_LEVEL * ankle_h
-    ahead = leg.ankle + _horizontal(tip - leg.ankle, up)
+    ahead = leg.ankle + horizontal(tip - leg.ankle, up)
     ball = leg.ankle + BALL_SHARE * (ahead - leg.ankle)
     ball = ball + (level - float(ball @ up)) * up
     end = ahead + (level - float(ahead @ up)) * up
     return ball, end
 
 
-def _horizontal(v: F64, up: F64) -> F64:
+def horizontal(v: F64, up: F64) -> F64:
     v = np.asarray(v, np.float64)
     if v.ndim == 1:
         return np.asarray(v - (v @ up) * up, np.float64)
     return np.asarray(v - (v @ up)[:, None] * up[None], np.float64)
 
 
-def _unit(v: F64) -> F64:
+def unit(v: F64) -> F64:
     n = float(np.linalg.norm(v))
     return np.asarray(v / n if n > 1e-12 else np.array([1.0, 0.0, 0.0]), np.float64)

@@ -3,7 +3,8 @@
 The evidence is measured on the lifted (3D) curve skeleton and the mesh, about the up axis,
 so it does not depend on the view, on rotation about up, or on scale: the limbs (leaf
 branches) and their lengths, how upright the body stands (height over its longest
-horizontal extent), and how many separate leaf ends touch the ground. A biped is a figure
+horizontal extent), and how many separate leaf ends touch the ground (a leg the lifting split
+off one seen behind another counts as its own contact). A biped is a figure
 whose torso the axis rebuilt and on which the biped template found two arms and two legs; a
 quadruped stands on four separate ground contacts (five with a tail or trunk reaching down)
 and is longer than it is tall.
@@ -53,8 +54,11 @@ def classify(mesh: Mesh, curve: CurveSkeleton, *, biped_found: bool) -> Classifi
             if length >= LIMB_MIN * height:
                 limbs.append(length / height)
     leaves = np.flatnonzero(degree == 1)
-    low = [curve.nodes[n] for n in leaves if curve.nodes[n] @ up <= ground + GROUND_ZONE * height]
-    contacts = _distinct(np.array(low, np.float64).reshape(-1, 3), CONTACT_APART * max(extent, height))
+    copies = {int(new) for new, _ in curve.node_copies}
+    low = [n for n in leaves if curve.nodes[n] @ up <= ground + GROUND_ZONE * height]
+    contacts = _distinct(np.array([curve.nodes[n] for n in low if n not in copies],
+                                  np.float64).reshape(-1, 3), CONTACT_APART * max(extent, height))
+    contacts += sum(n in copies for n in low)  # a split branch's copy: a limb hidden behind
     upright = height / max(extent, 1e-12)
     evidence: dict[str, Any] = {
         "limbs": len(limbs), "limb_lengths": sorted((round(x, 4) for x in limbs), reverse=True),

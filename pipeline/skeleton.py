@@ -16,7 +16,7 @@ import networkx as nx
 import numpy as np
 import trimesh
 
-from autoragdoll.pipeline import biped_template, bone_names, classification
+from autoragdoll.pipeline import biped_template, bone_names, classification, quadruped_template
 from autoragdoll.pipeline.errors import DegenerateSkeleton
 from autoragdoll.pipeline.geometry import RigSurface, is_watertight, segment_distance
 from autoragdoll.pipeline.options import PipelineOptions
@@ -69,6 +69,8 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
         raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
     template = biped_template.build(mesh, axis, curve)
     kind = classification.classify(mesh, curve, biped_found=template is not None)
+    if kind.kind == "quadruped":
+        template = quadruped_template.build(mesh, curve)
     up = np.asarray(mesh.up, np.float64)
     template_roles: dict[int, str] = {}
     if template is not None:
@@ -81,9 +83,9 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
         root = _choose_root(joints, roles, options)
     order, parent = _tree_order(joints, root)
     names = _names(order, parent, joints.positions, roles, up)
-    humanoid: dict[str, str] = {}
+    role_map: dict[str, str] = {}
     if template is not None:
-        names, humanoid = _template_names(order, names, template_roles, options)
+        names, role_map = _template_names(order, names, template_roles, template, options)
     remap = {j: i for i, j in enumerate(order)}
     parents = np.array([-1 if parent[j] < 0 else remap[parent[j]] for j in order], np.int64)
     rig = surface if surface is not None else RigSurface.build(mesh)
@@ -108,7 +110,8 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
         names=tuple(names), parents=frozen_array(parents), positions=frozen_array(positions),
         root=0, vertex_joint=frozen_array(vertex_joint), up=frozen_array(mesh.up, np.float64),
         diagnostics=diag, loops=loops, classification=kind.kind, forward=forward,
-        humanoid=humanoid,
+        humanoid=role_map if kind.kind == "biped" else {},
+        quadruped=role_map if kind.kind == "quadruped" else {},
     )
 
 
@@ -150,18 +153,19 @@ def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joi
 
 
 def _template_names(order: list[int], names: list[str], roles: dict[int, str],
+                    tpl: biped_template.Template,
                     options: PipelineOptions) -> tuple[list[str], dict[str, str]]:
     """Names of the template joints by ``options.bone_names`` (others keep theirs) and the
-    humanBone -> joint name map."""
+    humanBone (or quadruped role) -> joint name map."""
+    standard = dict(zip(tpl.bones, tpl.standard, strict=True))
+    ends = tpl.ends
     out = list(names)
     for i, j in enumerate(order):
         if j in roles:
             role = roles[j]
-            out[i] = bone_names.rename(role, biped_template.STANDARD[role][0], options.bone_names)
+            out[i] = bone_names.rename(role, standard[role], options.bone_names)
     out = _unique(out)
-    humanoid = {roles[j]: out[i] for i, j in enumerate(order)
-                if j in roles and roles[j] not in biped_template.END_BONES}
-    return out, humanoid
+    return out, {roles[j]: out[i] for i, j in enumerate(order) if j in roles and roles[j] not in ends}
 
 
 def _loop_joints(axis: ChordalAxis, curve: CurveSkeleton, node_joint: dict[int, int],

@@ -151,3 +151,24 @@ def test_bone_names_reach_every_artifact(scheme: str, hips: str, thigh: str) -> 
     xml = ET.parse(io.BytesIO(res.artifacts["ragdoll.xml"])).getroot()
     names = {e.get("name") for e in xml.iter("body")}
     assert any(n and thigh in n for n in names)
+
+
+def test_quadruped_template_roles_facing_and_sides() -> None:
+    """The sample's head is at +X: front legs nearer +X, its left (up x forward) at -Z."""
+    res = _run("quadruped")
+    skel = res.skeleton
+    q = skel.quadruped
+    legs = ("front_left", "front_right", "hind_left", "hind_right")
+    assert {"pelvis", "spine", "chest", "neck", "head", "tail"} <= set(q)
+    assert {f"{leg}_{part}" for leg in legs for part in ("upper", "lower", "foot")} <= set(q)
+    assert skel.forward is not None and skel.forward @ np.array([1.0, 0.0, 0.0]) > 0.95
+    pos = {role: skel.positions[skel.names.index(name)] for role, name in q.items()}
+    for side in ("left", "right"):
+        assert pos[f"front_{side}_foot"][0] > pos[f"hind_{side}_foot"][0] + 0.3
+    for where in ("front", "hind"):
+        assert pos[f"{where}_left_foot"][2] < 0 < pos[f"{where}_right_foot"][2]
+        assert pos[f"{where}_left_upper"][1] > pos[f"{where}_left_lower"][1] > pos[f"{where}_left_foot"][1]
+    assert pos["head"][0] > pos["chest"][0] > pos["pelvis"][0] > pos["tail"][0]
+    doc = json.loads(res.artifacts["skeleton.json"])
+    assert doc["quadruped"] == q and doc["classification"] == "quadruped"
+    assert "humanoid" not in doc

@@ -1,0 +1,196 @@
+"""Quadruped template: spine, neck, head, tail and four legs placed on the lifted axis.
+
+The four legs are the leaf branches that reach the ground in four separate places. They pair
+up by where they join the body: the pair nearer the head are the front legs. The body runs
+between the two pairs' roots (pelvis at the hind pair, chest at the front pair), the head is
+the highest other leaf (at the front end), the tail the longest one at the hind end. Forward
+points from the pelvis to the chest; the animal's left is ``up x forward``.
+
+Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
+``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail``, ``tail_mid``, and for each
+leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
+or shoulder), ``<leg>_lower`` (knee, hock or elbow), ``<leg>_foot`` (fetlock, ankle or wrist).
+Tips, not in the map: ``head_end``, ``tail_end``, ``<leg>_end``.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import networkx as nx
+import numpy as np
+
+from autoragdoll.pipeline.biped_template import (
+    LimbPath,
+    Template,
+    curve_graph,
+    horizontal,
+    limb_path,
+    middle,
+    point_at_height,
+    unit,
+)
+from autoragdoll.pipeline.classification import CONTACT_APART, GROUND_ZONE
+from autoragdoll.pipeline.results import F64, CurveSkeleton, Mesh
+
+NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
+TAIL_SHARES = (0.1, 0.5)  # tail and tail_mid along the pelvis -> tail tip path
+MIN_TAIL = 0.1  # a tail reaches at least this share of the height
+FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
+KNEE_SHARE = 0.5
+LEGS = ("front_left", "front_right", "hind_left", "hind_right")
+ENDS = frozenset({"head_end", "tail_end", *(f"{leg}_end" for leg in LEGS)})
+
+
+def build(mesh: Mesh, curve: CurveSkeleton) -> Template | None:
+    """The quadruped template, or None when four feet, two leg pairs and a head are not all
+    found."""
+    g = curve_graph(curve)
+    up = np.asarray(mesh.up, np.float64)
+    verts = np.asarray(mesh.vertices, np.float64)
+    h = verts @ up
+    ground, height = float(h.min()), max(float(np.ptp(h)), 1e-12)
+    extent = float(np.ptp(verts, axis=0).max())
+    leaves = [int(n) for n in g.nodes if g.degree(n) == 1]
+    feet = _feet(curve, leaves, up, ground, height, CONTACT_APART * max(extent, height))
+    if len(feet) != 4 or not all(nx.has_path(g, feet[0], f) for f in feet[1:]):
+        return None
+    steiner = set().union(*(nx.shortest_path(g, a, b, weight="length")
+                            for a, b in itertools.combinations(feet, 2)))
+    sub = g.subgraph(steiner)
+    roots = {f: _root(g, sub, f, feet) for f in feet}
+    pairs = min((((feet[0], x), tuple(y for y in feet[1:] if y != x)) for x in feet[1:]),
+                key=lambda pr: _pair_cost(curve, roots, pr))
+    ends = [_outer_root(g, curve, roots, pair, other) for pair, other in
+            ((pairs[0], pairs[1]), (pairs[1], pairs[0]))]
+    if ends[0] == ends[1]:
+        return None
+    others = [n for n in leaves if n not in feet]
+    dist = [nx.single_source_dijkstra_path_length(g, e, weight="length") for e in ends]
+    heads = [n for n in others if n in dist[0] and float(np.min([d[n] for d in dist])) >= MIN_TAIL * height]
+    if not heads:
+        return None
+    head = max(heads, key=lambda n: (float(curve.nodes[n] @ up), -n))
+    front = 0 if dist[0][head] < dist[1][head] else 1
+    hind_end, front_end = ends[1 - front], ends[front]
+    hind_pair, front_pair = pairs[1 - front], pairs[front]
+    tails = [n for n in heads if n != head and dist[1 - front][n] < dist[front][n]]
+    tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
+    return _assemble(g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
+                     tail)
+
+
+def _feet(curve: CurveSkeleton, leaves: list[int], up: F64, ground: float, height: float,
+          tol: float) -> list[int]:
+    """The lowest leaf of each separate ground contact, and the copies of split legs."""
+    copies = {int(new) for new, _ in curve.node_copies}
+    low = sorted((n for n in leaves if curve.nodes[n] @ up <= ground + GROUND_ZONE * height),
+                 key=lambda n: (float(curve.nodes[n] @ up), n))
+    feet: list[int] = []
+    for n in low:
+        if n in copies or all(np.linalg.norm(curve.nodes[n] - curve.nodes[m]) >= tol
+                              for m in feet if m not in copies):
+            feet.append(n)
+    return feet
+
+
+def _root(g: nx.Graph, sub: nx.Graph, foot: int, feet: list[int]) -> int:
+    """Where a foot's leg joins the body: the first node on its way to the other feet
+    where the feet's connecting tree branches."""
+    other = next(f for f in feet if f != foot)
+    for n in nx.shortest_path(g, foot, other, weight="length")[1:]:
+        if sub.degree(n) >= 3:
+            return int(n)
+    return int(other)
+
+
+def _pair_cost(curve: CurveSkeleton, roots: dict[int, int],
+               pairs: tuple[tuple[int, ...], tuple[int, ...]]) -> float:
+    return sum(float(np.linalg.norm(curve.nodes[roots[a]] - curve.nodes[roots[b]]))
+               for a, b in pairs)
+
+
+def _outer_root(g: nx.Graph, curve: CurveSkeleton, roots: dict[int, int],
+                pair: tuple[int, ...], other: tuple[int, ...]) -> int:
+    """Of a pair's two roots, the one farther from the other pair (the body's end)."""
+    target = roots[other[0]]
+
+    def far(n: int) -> float:
+        return float(nx.shortest_path_length(g, n, target, weight="length"))
+
+    return max((roots[f] for f in pair), key=lambda n: (far(n), -n))
+
+
+def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_end: int,
+              front_end: int, hind_pair: tuple[int, ...], front_pair: tuple[int, ...],
+              head: int, tail: int | None) -> Template:
+    """Template joints in parent-first order, and the curve branches each chain claims."""
+    body = limb_path(g, curve, hind_end, front_end)
+    forward = unit(horizontal(body.points[-1] - body.points[0], up))
+    left = unit(np.cross(up, forward))
+    centre = body.at(0.5 * float(body.arc[-1]))
+    pos: dict[str, F64] = {"pelvis": body.points[0], "spine": centre, "chest": body.points[-1]}
+    parent: dict[str, str | None] = {"pelvis": None, "spine": "pelvis", "chest": "spine"}
+    chains: dict[str, list[str]] = {"body": ["pelvis", "spine", "chest"]}
+    paths: list[tuple[str, LimbPath]] = [("body", body)]
+    hp = limb_path(g, curve, front_end, head)
+    hl = float(hp.arc[-1])
+    pos.update(neck=hp.at(NECK_SHARE * hl), head=hp.at(HEAD_SHARE * hl), head_end=hp.points[-1])
+    parent.update(neck="chest", head="neck", head_end="head")
+    chains["head"] = ["chest", "neck", "head", "head_end"]
+    paths.append(("head", hp))
+    if tail is not None:
+        tp = limb_path(g, curve, hind_end, tail)
+        tl = float(tp.arc[-1])
+        pos.update(tail=tp.at(TAIL_SHARES[0] * tl), tail_mid=tp.at(TAIL_SHARES[1] * tl),
+                   tail_end=tp.points[-1])
+        parent.update(tail="pelvis", tail_mid="tail", tail_end="tail_mid")
+        chains["tail"] = ["pelvis", "tail", "tail_mid", "tail_end"]
+        paths.append(("tail", tp))
+    for where, pair, base in (("front", front_pair, "chest"), ("hind", hind_pair, "pelvis")):
+        base_node = front_end if where == "front" else hind_end
+        for foot in sorted(pair, key=lambda f: -float((curve.nodes[f] - centre) @ left)):
+            side = "left" if (curve.nodes[foot] - centre) @ left > 0 else "right"
+            leg = f"{where}_{side}"
+            if f"{leg}_upper" in pos:  # both feet on one side: name the second the other
+                leg = f"{where}_{'right' if side == 'left' else 'left'}"
+            lp = limb_path(g, curve, base_node, foot)
+            for k, p in _place_leg(lp, up, ground).items():
+                pos[f"{leg}_{k}"] = p
+            parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
+                           f"{leg}_foot": f"{leg}_lower", f"{leg}_end": f"{leg}_foot"})
+            chains[leg] = [base, f"{leg}_upper", f"{leg}_lower", f"{leg}_foot", f"{leg}_end"]
+            paths.append((leg, lp))
+    bones = list(pos)
+    index = {b: i for i, b in enumerate(bones)}
+    branch_chain: dict[int, str] = {}
+    claimed: set[int] = set()
+    for name, path in paths:
+        for b in path.branches:
+            branch_chain.setdefault(b, name)
+        claimed |= set(path.nodes)
+    return Template(
+        bones=tuple(bones), positions=np.array([pos[b] for b in bones], np.float64),
+        parents=np.array([-1 if parent[b] is None else index[str(parent[b])] for b in bones],
+                         np.int64),
+        chains={k: [index[b] for b in v] for k, v in chains.items()},
+        branch_chain=branch_chain, claimed_nodes=frozenset(claimed), forward=forward,
+        evidence={"cues": {"head_end": "front"}, "confidence": 1.0 if tail is not None else 0.5,
+                  "left_axis": left},
+        standard=tuple(bones), ends=ENDS, kind="quadruped",
+    )
+
+
+def _place_leg(leg: LimbPath, up: F64, ground: float) -> dict[str, F64]:
+    """Upper (hip or shoulder: where the leg leaves the body), lower and foot joints and the
+    tip of a leg path running body -> foot."""
+    limb = leg.after_root()
+    top = float(leg.points[0] @ up)
+    r0 = float(leg.radius[0]) if len(leg.radius) else 0.0
+    upper = point_at_height(limb, top - 0.5 * r0, up) if r0 > 0 else limb.points[0]
+    s0 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - upper, axis=1)))])
+    upper_h = float(upper @ up)
+    foot = point_at_height(limb, ground + FOOT_SHARE * (upper_h - ground), up)
+    s1 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - foot, axis=1)))])
+    lower = middle(limb, s0, s1, KNEE_SHARE) if s1 > s0 else limb.at(0.5 * float(limb.arc[-1]))
+    return {"upper": upper, "lower": lower, "foot": foot, "end": limb.points[-1]}
