@@ -9,6 +9,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.service.app import create_app
 from autoragdoll.service.settings import Settings
 
@@ -16,9 +17,13 @@ SPEC_PATH = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
 
 
 def current_spec() -> dict[str, Any]:
-    """The app's OpenAPI document (independent of any local data or environment)."""
+    """The app's OpenAPI document (independent of any local data or environment), with the
+    PipelineOptions model the upload's ``options`` JSON follows among its schemas."""
     with tempfile.TemporaryDirectory() as tmp:
-        return create_app(Settings(data_dir=Path(tmp), redis_url=None)).openapi()
+        spec = create_app(Settings(data_dir=Path(tmp), redis_url=None)).openapi()
+    schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+    schemas.setdefault("PipelineOptions", PipelineOptions.model_json_schema())
+    return spec
 
 
 def render(spec: dict[str, Any]) -> str:
