@@ -92,3 +92,8 @@ ERROR_CLASSES: tuple[type[PipelineError], ...] = (
     DegenerateSkeleton,
     Canceled,
 )
+
+
+class RetargetFailed(PipelineError):
+    code = "retarget-failed"
+    title = "Animation could not be retargeted"

@@ -50,6 +50,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--debug-images", action="store_true", help="also render the stage pictures")
     add_option_flags(r)
     r.set_defaults(func=_cmd_rig)
+    t = sub.add_parser("retarget", help="play a humanoid clip from CLIP.glb on the humanoid "
+                       "rig RIG.glb (e.g. a rigged.glb), written to OUT.glb")
+    t.add_argument("clip", type=Path, help="GLB with a humanoid rig and its animations")
+    t.add_argument("rig", type=Path, help="GLB with the humanoid rig to animate")
+    t.add_argument("-o", "--output", required=True, type=Path)
+    t.add_argument("--clip-name", default=None, help="animation to take (default: the first)")
+    t.set_defaults(func=_cmd_retarget)
     if importlib.util.find_spec("autoragdoll.service.serve") is None:
         return p
     from autoragdoll.service import keys_cli, serve
@@ -130,6 +137,20 @@ def _cmd_rig(args: argparse.Namespace) -> int:
     t = result.timings["total"]
     print(f"rigged {path.name}: {len(result.skeleton.names)} joints, "
           f"{len(result.ragdoll.bodies) if result.ragdoll else 0} bodies, {t:.2f} s -> {out}")
+    return 0
+
+
+def _cmd_retarget(args: argparse.Namespace) -> int:
+    from autoragdoll.pipeline.retarget import retarget
+
+    for path in (args.clip, args.rig):
+        if not path.is_file():
+            raise OSError(f"no such file: {path}")
+    out = retarget(args.clip.read_bytes(), args.rig.read_bytes(), clip=args.clip_name)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(args.output, out)
+    print(f"retargeted {args.clip_name or 'the first clip'} of {args.clip.name} onto "
+          f"{args.rig.name} -> {args.output}")
     return 0
 
 
