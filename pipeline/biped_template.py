@@ -264,8 +264,9 @@ def _place_leg(leg: LimbPath, verts: F64, up: F64, across: F64, ground: float, h
 
 
 def _ankle_height(foot_v: F64, up: F64, across: F64, ground: float, height: float) -> float:
-    """Height above the ground where the foot widens out of the shin (front-to-back length
-    of horizontal slices), clamped to ANKLE_RANGE; ANKLE_DEFAULT if it never does."""
+    """Height above the ground where the foot widens out of the shin: the top of the highest
+    horizontal slice (in ANKLE_RANGE) that is FOOT_WIDEN x longer front to back than the
+    shin; ANKLE_DEFAULT if none is, or if the whole range is that wide (a boot)."""
     if len(foot_v) < 8:
         return ANKLE_DEFAULT * height
     h = (foot_v @ up - ground) / max(height, 1e-12)
@@ -281,14 +282,11 @@ def _ankle_height(foot_v: F64, up: F64, across: F64, ground: float, height: floa
     if len(shin) == 0:
         return ANKLE_DEFAULT * height
     ref = float(np.median(shin))
-    wide = np.isfinite(length) & (length > FOOT_WIDEN * ref)
-    k = 0
-    while k < SLICES and (wide[k] or not np.isfinite(length[k])) and mids[k] <= ANKLE_RANGE[1]:
-        k += 1
-    if k == 0 or k >= SLICES or mids[k] > ANKLE_RANGE[1]:
+    wide = np.flatnonzero(np.isfinite(length) & (length > FOOT_WIDEN * ref)
+                          & (mids <= ANKLE_RANGE[1]))
+    if len(wide) == 0 or edges[wide[-1] + 1] >= ANKLE_RANGE[1]:
         return ANKLE_DEFAULT * height  # no widening, or a boot as wide as the whole zone
-    share = float(np.clip(edges[k], ANKLE_RANGE[0], ANKLE_RANGE[1]))
-    return share * height
+    return float(np.clip(edges[wide[-1] + 1], ANKLE_RANGE[0], ANKLE_RANGE[1])) * height
 
 
 def point_at_height(path: LimbPath, target: float, up: F64) -> F64:

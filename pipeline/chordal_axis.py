@@ -34,6 +34,10 @@ from autoragdoll.pipeline.results import (
 
 STAGE = "chordal_axis"
 TEDDY_SLACK = 1.0  # circle test: points within SLACK x half the edge length
+# A leaf branch of a non-biped survives only if at least this many times as long as the body
+# is wide (2 x the inscribed radius) where it joins: outline noise, the corners of square
+# parts and seams between rigid parts are shorter.
+JOIN_WIDTHS = 1.0
 SMOOTH_ITERATIONS = 4
 
 
@@ -54,11 +58,12 @@ def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
     _prune_short(graph, options.prune_min_edges)
     torso = biped.rebuild(graph, sil, up_alignment=up_alignment, spacing=tri.spacing)
     roles, spine_nodes = (torso.roles, torso.spine_nodes) if torso else ({}, set())
+    narrow = 0 if torso else _prune_narrow_joins(graph, boundary)
     bridges = _connect_components(graph)
     if graph.g.number_of_edges() == 0:
         raise DegenerateSkeleton("the chordal axis is empty after pruning", stage=STAGE)
     diag: dict[str, Any] = {"humanoid": torso is not None, "cycles_cut": len(cuts),
-                            "bridges": bridges}
+                            "bridges": bridges, "short_branches_pruned": narrow}
     return _to_branches(graph, boundary, tri.spacing, roles, spine_nodes, before, diag, cuts)
 
 
@@ -150,6 +155,31 @@ def _prune_short(graph: AxisGraph, min_edges: int) -> None:
                 g.remove_nodes_from(inner)
                 changed = True
                 break
+
+
+def _prune_narrow_joins(graph: AxisGraph, boundary: object) -> int:
+    """Drop leaf chains shorter than JOIN_WIDTHS x the body's width at their junction,
+    shortest first, while more than two leaves remain; return how many were dropped."""
+    g, pos = graph.g, graph.pos
+    dropped = 0
+    while sum(1 for n in g.nodes if g.degree(n) == 1) > 2:
+        best: tuple[float, list[int]] | None = None
+        for ch in chains(g):
+            ends = (g.degree(ch[0]), g.degree(ch[-1]))
+            if sorted(ends)[0] != 1 or max(ends) < 3:
+                continue
+            leaf_first = ends[0] == 1
+            junction = ch[-1] if leaf_first else ch[0]
+            p = np.array([pos[n] for n in ch])
+            length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+            width = 2.0 * float(node_radius(graph, [junction], boundary)[0])
+            if length < JOIN_WIDTHS * width and (best is None or length / width < best[0]):
+                best = (length / width, ch[:-1] if leaf_first else ch[1:])
+        if best is None:
+            return dropped
+        g.remove_nodes_from(best[1])
+        dropped += 1
+    return dropped
 
 
 def _merge_close_junctions(graph: AxisGraph, boundary: object) -> None:

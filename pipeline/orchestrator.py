@@ -80,6 +80,19 @@ def run_pipeline(
         axis = chordal_axis.run(
             tri, sil, up_alignment=float(abs(mesh.up @ proj.basis[1])), options=opts
         )
+        front = None if axis.diagnostics["humanoid"] else projection.front_view(
+            mesh, proj, options=opts)
+    if front is not None:  # a standing figure not seen as a biped: look from its front too
+        with timer.stage("silhouette"):
+            sil2 = silhouette.run(mesh, front, options=opts)
+        with timer.stage("triangulation"):
+            tri2 = triangulation.run(sil2, options=opts)
+        with timer.stage("chordal_axis"):
+            axis2 = chordal_axis.run(
+                tri2, sil2, up_alignment=float(abs(mesh.up @ front.basis[1])), options=opts
+            )
+        if axis2.diagnostics["humanoid"]:
+            proj, sil, tri, axis = front, sil2, tri2, axis2
     if opts.lifting == "raycast":
         with timer.stage("refinement"):
             surface = RigSurface.build(mesh)  # one ray index (BVH) for every ray-casting stage

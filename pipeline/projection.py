@@ -40,6 +40,9 @@ TOP_VIEW_COS = np.cos(np.deg2rad(45.0))  # |d.up| above this: seen from above
 SKEW_MIN = 0.05  # standardised third moment below this: no preferred side
 PARALLEL_EPS = 1e-9
 DIRECTION_CHUNK = 32  # directions rasterised per batch (bounds memory)
+UPRIGHT_COS = 0.3  # front_view: only for views within ~73 degrees of horizontal
+FRONT_UPRIGHT = 0.8  # front_view: a standing figure is at least this tall against its length
+FRONT_SAME_COS = 0.94  # front_view: a view within ~20 degrees of the current one is the same
 
 
 def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
@@ -68,6 +71,39 @@ def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
         area=float(area),
         pca_area=pca_area,
         candidates_tried=int(tried),
+    )
+
+
+def front_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> Projection | None:
+    """The view along a standing figure's thinnest horizontal direction (a biped's front
+    view: its legs stand apart), or None when the figure does not stand taller than
+    FRONT_UPRIGHT x its length, is not seen from the side, or is already seen this way."""
+    verts, faces = rigged_faces(mesh)
+    up = _unit(np.asarray(mesh.up, np.float64))
+    if abs(float(current.basis[2] @ up)) > 1.0 - UPRIGHT_COS or len(faces) == 0:
+        return None
+    tri = verts[faces]
+    centres, weights = _centres(tri)
+    pts = _surface_samples(tri, weights, _diameter(centres), np.random.default_rng(options.seed))
+    flat = pts - np.outer(pts @ up, up)
+    flat = flat - flat.mean(axis=0)
+    _, vecs = np.linalg.eigh(flat.T @ flat)
+    horizontal = [vecs[:, k] for k in range(3) if abs(float(vecs[:, k] @ up)) < 0.5]
+    if len(horizontal) < 2:
+        return None
+    thin, long = horizontal[0], horizontal[-1]
+    height = float(np.ptp(pts @ up))
+    if height < FRONT_UPRIGHT * float(np.ptp(flat @ long)):
+        return None
+    if abs(float(thin @ current.basis[2])) > FRONT_SAME_COS:
+        return None
+    basis = _basis(_orient(_unit(thin), up, pts), up, pts)
+    v = np.asarray(mesh.vertices, np.float64)
+    return Projection(
+        basis=frozen_array(basis, np.float64),
+        points=frozen_array(v @ basis[:2].T, np.float64),
+        depth=frozen_array(v @ basis[2], np.float64),
+        area=current.area, pca_area=current.pca_area, candidates_tried=current.candidates_tried + 1,
     )
 
 

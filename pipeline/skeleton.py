@@ -89,8 +89,9 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     remap = {j: i for i, j in enumerate(order)}
     parents = np.array([-1 if parent[j] < 0 else remap[parent[j]] for j in order], np.int64)
     rig = surface if surface is not None else RigSurface.build(mesh)
-    joints = _Joints(_pull_inside(rig, joints.positions), joints.edges, joints.branch_joints,
-                     joints.node_joint)
+    axis_points = np.vstack([np.asarray(b, np.float64) for b in curve.branches])
+    joints = _Joints(_pull_inside(rig, joints.positions, axis_points), joints.edges,
+                     joints.branch_joints, joints.node_joint)
     positions = joints.positions[order]
     vj = _vertex_joints(mesh, decomposition, joints, parent)
     vertex_joint = np.array([remap[j] for j in vj], np.int64) if len(vj) else vj
@@ -493,9 +494,10 @@ def _vertex_joints(mesh: Mesh, decomposition: Decomposition, joints: _Joints,
     return out
 
 
-def _pull_inside(surface: RigSurface, positions: F64) -> F64:
+def _pull_inside(surface: RigSurface, positions: F64, axis_points: F64) -> F64:
     """Move joints that lie outside a closed surface to the middle of the body beneath
-    their nearest surface point (a smoothed axis can cut a corner of a thin limb)."""
+    their nearest surface point (a smoothed axis can cut a corner of a thin limb); a joint
+    still outside (a concave spot) goes to the nearest inside point of the curve skeleton."""
     rig = surface.mesh
     if surface.empty or not is_watertight(len(rig.vertices), np.asarray(rig.faces, np.int64)):
         return positions
@@ -511,4 +513,10 @@ def _pull_inside(surface: RigSurface, positions: F64) -> F64:
     mid = closest + 0.5 * PULL_DEPTH * eps * inward
     mid[ray] = 0.5 * (closest[ray] + loc)
     fixed[np.flatnonzero(out)] = mid
+    still = np.flatnonzero(out)[~surface.contains(mid)]
+    if len(still):
+        inside = axis_points[surface.contains(axis_points)]
+        if len(inside):
+            d = np.linalg.norm(fixed[still][:, None] - inside[None], axis=2)
+            fixed[still] = inside[np.argmin(d, axis=1)]
     return fixed
