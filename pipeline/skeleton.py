@@ -45,6 +45,7 @@ TIE_DIGITS = 9
 # A cut loop's ends close only if this near in 3D, as a share of the skeleton's extent: a 2D
 # cycle of parts lying in front of each other (a hand over a hip) lifts to ends apart in depth.
 LOOP_CLOSE_SHARE = 0.02
+HEAD_BONES = frozenset({"head", "headEnd", "head_end"})  # template head joints (both kinds)
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
 
 
@@ -121,7 +122,9 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
 
 def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joints, dict[int, str]]:
     """Template joints (first, the hips at 0) plus the generic joints of every curve branch
-    the template does not claim, hung from the nearest template joint; and joint -> role."""
+    the template does not claim, hung from the nearest template joint; and joint -> role.
+    Branches growing from the head (ears, horns, hair, antennae) add no joints: the head is
+    one rigid bone, and their vertices bind to the head's chain."""
     k = len(tpl.bones)
     positions: list[F64] = list(tpl.positions)
     edges = [(int(p), i) for i, p in enumerate(tpl.parents.tolist()) if p >= 0]
@@ -137,10 +140,11 @@ def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joi
             positions.append(generic.positions[j])
         return new_of[j]
 
+    on_head = _head_growths(tpl, generic, claimed_joint)
     branch_joints: list[list[int]] = []
     for b, chain in enumerate(generic.branch_joints):
-        if b in tpl.branch_chain:
-            branch_joints.append(list(tpl.chains[tpl.branch_chain[b]]))
+        if b in tpl.branch_chain or b in on_head:
+            branch_joints.append(list(tpl.chains[tpl.branch_chain.get(b, "head")]))
             continue
         if chain[0] in claimed_joint and chain[-1] in claimed_joint:
             branch_joints.append([])  # a parallel copy of a claimed branch
@@ -151,6 +155,27 @@ def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joi
     node_joint = {n: new_of[j] for n, j in generic.node_joint.items() if j in new_of}
     roles = {i: tpl.bones[i] for i in range(k)}
     return _Joints(np.array(positions, np.float64), edges, branch_joints, node_joint), roles
+
+
+def _head_growths(tpl: biped_template.Template, generic: _Joints,
+                  claimed: set[int]) -> set[int]:
+    """Unclaimed curve branches whose connected group attaches to the head's joints."""
+    head = {i for i, b in enumerate(tpl.bones) if b in HEAD_BONES}
+    free = [b for b, ch in enumerate(generic.branch_joints) if b not in tpl.branch_chain]
+    g = nx.Graph()
+    for b in free:
+        ch = generic.branch_joints[b]
+        g.add_node(("b", b))
+        for j in (ch[0], ch[-1]):
+            g.add_edge(("b", b), ("c", j) if j in claimed else ("j", j))
+    out: set[int] = set()
+    for comp in nx.connected_components(g):
+        touch = [j for kind, j in comp if kind == "c"]
+        near = {int(np.argmin(np.linalg.norm(tpl.positions - generic.positions[j], axis=1)))
+                for j in touch}
+        if near and near <= head:
+            out |= {b for kind, b in comp if kind == "b"}
+    return out
 
 
 def _template_names(order: list[int], names: list[str], roles: dict[int, str],
