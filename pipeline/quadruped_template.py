@@ -38,7 +38,6 @@ TAIL_SHARES = (0.1, 0.5)  # tail and tail_mid along the pelvis -> tail tip path
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
 FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
 KNEE_SHARE = 0.5
-PAIR_REACH = 0.25  # a pair's joints this close (share of the leg's height) share one spot
 LEGS = ("front_left", "front_right", "hind_left", "hind_right")
 ENDS = frozenset({"head_end", "tail_end", *(f"{leg}_end" for leg in LEGS)})
 
@@ -78,7 +77,7 @@ def build(mesh: Mesh, curve: CurveSkeleton) -> Template | None:
     tails = [n for n in heads if n != head and dist[1 - front][n] < dist[front][n]]
     tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
     return _assemble(g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
-                     tail, verts)
+                     tail)
 
 
 def _feet(curve: CurveSkeleton, leaves: list[int], up: F64, ground: float, height: float,
@@ -124,7 +123,7 @@ def _outer_root(g: nx.Graph, curve: CurveSkeleton, roots: dict[int, int],
 
 def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_end: int,
               front_end: int, hind_pair: tuple[int, ...], front_pair: tuple[int, ...],
-              head: int, tail: int | None, verts: F64) -> Template:
+              head: int, tail: int | None) -> Template:
     """Template joints in parent-first order, and the curve branches each chain claims."""
     body = limb_path(g, curve, hind_end, front_end)
     forward = unit(horizontal(body.points[-1] - body.points[0], up))
@@ -162,7 +161,6 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
                            f"{leg}_foot": f"{leg}_lower", f"{leg}_end": f"{leg}_foot"})
             chains[leg] = [base, f"{leg}_upper", f"{leg}_lower", f"{leg}_foot", f"{leg}_end"]
             paths.append((leg, lp))
-        _spread_pair(pos, where, verts, up, left)
     bones = list(pos)
     index = {b: i for i, b in enumerate(bones)}
     branch_chain: dict[int, str] = {}
@@ -181,27 +179,6 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
                   "left_axis": left},
         standard=tuple(bones), ends=ENDS, kind="quadruped",
     )
-
-
-def _spread_pair(pos: dict[str, F64], where: str, verts: F64, up: F64, left: F64) -> None:
-    """Joints of a pair of legs lifted onto one spot (one leg hidden behind the other in the
-    view) move apart sideways, each to the middle of the mesh on its side of that spot."""
-    a, b = f"{where}_left", f"{where}_right"
-    parts = ("upper", "lower", "foot", "end")
-    if f"{a}_upper" not in pos or f"{b}_upper" not in pos:
-        return
-    top, bottom = float(pos[f"{a}_upper"] @ up), float(pos[f"{a}_end"] @ up)
-    reach = PAIR_REACH * max(top - bottom, 1e-12)
-    for k in parts:
-        if float(np.linalg.norm(pos[f"{a}_{k}"] - pos[f"{b}_{k}"])) > reach:
-            continue
-        p = 0.5 * (pos[f"{a}_{k}"] + pos[f"{b}_{k}"])
-        near = verts[np.linalg.norm(horizontal(verts - p, up), axis=1) <= reach]
-        near = near[np.abs((near - p) @ up) <= reach]
-        x = (near - p) @ left
-        if (x > 0).any() and (x < 0).any():
-            pos[f"{a}_{k}"] = p + float(np.mean(x[x > 0])) * left
-            pos[f"{b}_{k}"] = p + float(np.mean(x[x < 0])) * left
 
 
 def _place_leg(leg: LimbPath, up: F64, ground: float) -> dict[str, F64]:
