@@ -9,18 +9,8 @@ from autoragdoll.pipeline.biped_template import REQUIRED
 from tests.conftest import require_shared_models
 from tests.pipeline.model_runs import HUMANOIDS, QUADRUPEDS, run_model
 
-# cesiumman's best view (largest projected area) is oblique: its legs overlap in the outline,
-# so no crotch is seen and the biped rebuild cannot fire (a view-choice limit, issue 8).
-MISSED = {"cesiumman.glb"}
 
-
-def _humanoid_params() -> list[object]:
-    return [pytest.param(n, marks=pytest.mark.xfail(reason="legs overlap in the chosen view",
-                                                    strict=True)) if n in MISSED else n
-            for n in HUMANOIDS]
-
-
-@pytest.mark.parametrize("name", _humanoid_params())
+@pytest.mark.parametrize("name", HUMANOIDS)
 def test_humanoid_is_a_biped_with_every_required_bone(name: str) -> None:
     require_shared_models()
     skel = run_model(name).skeleton
