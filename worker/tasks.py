@@ -19,7 +19,7 @@ from autoragdoll.worker.celery_app import app, settings
 
 log = logging.getLogger(__name__)
 STORAGE_RETRY_BASE_S = 1.0
-STORAGE_RETRY_MAX_S = 10.0
+STORAGE_RETRY_MAX_S = 5.0
 
 
 @functools.cache
