@@ -40,6 +40,12 @@ class ExternalReference(PipelineError):
     title = "Mesh refers to an external resource"
 
 
+class UnsupportedExtension(PipelineError):
+    code = "unsupported-extension"
+    title = "Mesh needs an unsupported extension"
+    status = 415
+
+
 class EmptyMesh(PipelineError):
     code = "empty-mesh"
     title = "Mesh has no usable geometry"
@@ -84,6 +90,7 @@ ERROR_CLASSES: tuple[type[PipelineError], ...] = (
     UnsupportedFormat,
     UnreadableMesh,
     ExternalReference,
+    UnsupportedExtension,
     EmptyMesh,
     InvalidGeometry,
     MeshTooLarge,

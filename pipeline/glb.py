@@ -63,6 +63,8 @@ def read_json(data: bytes, fmt: str = "glb", *, stage: str = "mesh_loading") -> 
             value = json.loads(data.decode("utf-8-sig"))
         else:
             value = json.loads(json_chunk(data).decode("utf-8"))
+    except RecursionError as exc:  # JSON nested thousands deep
+        raise UnreadableMesh(f"the {fmt} header's JSON is nested too deeply", stage=stage) from exc
     except (ValueError, UnicodeDecodeError) as exc:
         message = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:MAX_QUOTE_CHARS]
         raise UnreadableMesh(f"cannot read the {fmt} header: {message}", stage=stage) from exc

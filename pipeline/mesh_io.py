@@ -42,6 +42,7 @@ from autoragdoll.pipeline.errors import (
     MeshTooLarge,
     PipelineError,
     UnreadableMesh,
+    UnsupportedExtension,
     UnsupportedFormat,
 )
 from autoragdoll.pipeline.geometry import is_watertight
@@ -64,6 +65,23 @@ AUTO_UP_RATIO = 1.25
 SNIFF_BYTES = 65536
 # Longest error detail taken from a parser's exception.
 MAX_DETAIL_CHARS = 200
+# Largest coordinate magnitude accepted (file units): beyond it squares and volumes of the
+# mesh's extent overflow or lose all precision.
+MAX_ABS_COORDINATE = 1.0e9
+# A mesh never uses more than three vertices per face: declarations beyond that, for the
+# allowed faces, are refused before anything is allocated.
+VERTICES_PER_FACE = 3
+# glTF node graphs: deepest nesting, and most node visits while counting instances.
+MAX_NODE_DEPTH = 1000
+MAX_NODE_VISITS = 1_000_000
+# glTF extensions that compress geometry (the accessors then hold no plain data).
+COMPRESSION_EXTENSIONS = ("KHR_draco_mesh_compression", "EXT_meshopt_compression",
+                          "KHR_meshopt_compression")
+_GLTF_COMPONENT_BYTES = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_GLTF_TYPE_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9,
+                         "MAT4": 16}
+_GLTF_TRIANGLES, _GLTF_STRIP, _GLTF_FAN = 4, 5, 6
+_PLY_ELEMENT = re.compile(rb"^element\s+(\w+)\s+(\d+)", re.MULTILINE)
 
 _STL_HEADER_BYTES = 84
 _STL_FACE_BYTES = 50
@@ -121,7 +139,9 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
         raise EmptyMesh("upload is empty (0 bytes)", stage=STAGE)
     if fmt in ("glb", "gltf"):
         glb.check_self_contained(data, fmt, stage=STAGE)
-    parts = _scene_parts(_parse(data, fmt))
+        check_gltf_extensions(glb.read_json(data, fmt, stage=STAGE))
+    check_declared_counts(data, fmt, options)
+    parts = _scene_parts(_parse(_lenient_text(data, fmt), fmt))
     if not parts and _sniff(data) is None:
         raise UnreadableMesh(
             f"no geometry parsed from {len(data)} bytes: not valid {fmt} data (garbage or truncated)",
@@ -227,6 +247,231 @@ def _is_binary_stl(data: bytes) -> bool:
 
 
 # ---------------------------------------------------------------------------- parsing
+
+
+def check_declared_counts(data: bytes, fmt: str, options: PipelineOptions, *,
+                          stage: str = STAGE) -> None:
+    """Refuse (MeshTooLarge) a file whose declared or counted elements exceed the options'
+    caps, before anything is parsed: OBJ ``v``/``f`` lines, OFF and PLY header counts, STL
+    triangles, glTF accessor counts times node instances. Faces are held to ``max_faces``;
+    vertices to three per allowed face (seams split vertices, the cleaned mesh is held to
+    ``max_vertices`` later)."""
+    max_faces = options.max_faces
+    max_verts = max(options.max_vertices, VERTICES_PER_FACE * max_faces)
+    if fmt in ("gltf", "glb"):
+        verts, faces = _gltf_declared(data, fmt, max_verts)
+    else:
+        verts, faces = _declared_elements(data, fmt)
+    if faces > max_faces:
+        raise MeshTooLarge(f"the {fmt} file declares {faces} faces, limit is max_faces = "
+                           f"{max_faces}", stage=stage)
+    if verts > max_verts:
+        raise MeshTooLarge(f"the {fmt} file declares {verts} vertices, limit is "
+                           f"{VERTICES_PER_FACE} per allowed face ({max_verts})", stage=stage)
+
+
+def _declared_elements(data: bytes, fmt: str) -> tuple[int, int]:
+    """(vertices, faces) an OBJ, OFF, PLY or STL file declares, by header or by a count of
+    its lines, without decoding it."""
+    if fmt == "obj":  # the parser's own rule: data lines start right after a newline
+        head = data.lstrip()
+        return (data.count(b"\nv ") + head.startswith(b"v "),
+                data.count(b"\nf") + head.startswith(b"f"))
+    if fmt == "off":
+        found = _OFF_COUNTS.match(data[:SNIFF_BYTES])
+        return (int(found.group(1)), int(found.group(2))) if found else (0, 0)
+    if fmt == "ply":
+        end = data.find(b"end_header", 0, SNIFF_BYTES)
+        counts = {m.group(1): int(m.group(2)) for m in _PLY_ELEMENT.finditer(data[:max(end, 0)])}
+        return counts.get(b"vertex", 0), counts.get(b"face", 0) + counts.get(b"tristrips", 0)
+    if fmt == "stl":
+        if _is_binary_stl(data):
+            (count,) = struct.unpack_from("<I", data, 80)
+            return 3 * count, count
+        corners = data.count(b"vertex") + data.count(b"VERTEX")
+        return corners, corners // 3
+    return 0, 0
+
+
+def _lenient_text(data: bytes, fmt: str) -> bytes:
+    """Text formats with bytes that are not UTF-8 (a Latin-1 comment) as valid UTF-8, the
+    bad bytes replaced, so the parser never guesses an encoding."""
+    if fmt not in ("obj", "off", "stl") or data.isascii() or (fmt == "stl" and _is_binary_stl(data)):
+        return data
+    return data.decode("utf-8", errors="replace").encode("utf-8")
+
+
+def check_gltf_extensions(header: Any, *, stage: str = STAGE) -> None:
+    """Refuse geometry compression (Draco, meshopt): required by the file, or on a primitive
+    whose positions have no plain data to fall back on."""
+    if not isinstance(header, dict):
+        return
+    required = header.get("extensionsRequired")
+    needed = [e for e in (required if isinstance(required, list) else []) if e in COMPRESSION_EXTENSIONS]
+    accessors = _list(header.get("accessors"))
+    for mesh in _list(header.get("meshes")):
+        for prim in _list(mesh.get("primitives") if isinstance(mesh, dict) else None):
+            ext = prim.get("extensions") if isinstance(prim, dict) else None
+            if isinstance(ext, dict) and "KHR_draco_mesh_compression" in ext:
+                pos = _attr(prim, "POSITION")
+                acc = accessors[pos] if pos is not None and 0 <= pos < len(accessors) else None
+                if not isinstance(acc, dict) or acc.get("bufferView") is None:
+                    needed.append("KHR_draco_mesh_compression")
+    if needed:
+        raise UnsupportedExtension(
+            f"the glTF needs {', '.join(sorted(set(map(str, needed))))} (compressed geometry), "
+            "which is not supported; export it without mesh compression", stage=stage)
+
+
+def _gltf_declared(data: bytes, fmt: str, max_elements: int) -> tuple[int, int]:
+    """(vertices, faces) of the flattened glTF scene as declared: each mesh's POSITION and
+    index accessor counts times the node paths that place it. Raises UnreadableMesh for
+    accessors that overrun their buffers, MeshTooLarge for one longer than ``max_elements``
+    times four (no mesh within the caps needs more), and for node graphs that never end."""
+    header = glb.read_json(data, fmt, stage=STAGE)
+    accessors = _list(header.get("accessors"))
+    _check_accessors(header, accessors, data, fmt, max_elements)
+    per_mesh = [_mesh_counts(m, accessors) for m in _list(header.get("meshes"))]
+    uses = _mesh_instances(header, len(per_mesh))
+    verts = sum(n * per_mesh[m][0] for m, n in uses.items())
+    faces = sum(n * per_mesh[m][1] for m, n in uses.items())
+    return verts, faces
+
+
+def _list(value: Any) -> list[Any]:
+    return value if isinstance(value, list) else []
+
+
+def _index(value: Any) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) and value >= 0 else None
+
+
+def _attr(prim: dict[str, Any], name: str) -> int | None:
+    attrs = prim.get("attributes")
+    return _index(attrs.get(name)) if isinstance(attrs, dict) else None
+
+
+def _count_of(accessors: list[Any], i: int | None) -> int:
+    acc = accessors[i] if i is not None and i < len(accessors) else None
+    count = _index(acc.get("count")) if isinstance(acc, dict) else None
+    return count or 0
+
+
+def _mesh_counts(mesh: Any, accessors: list[Any]) -> tuple[int, int]:
+    """(vertices, triangles) one glTF mesh declares."""
+    verts = faces = 0
+    for prim in _list(mesh.get("primitives") if isinstance(mesh, dict) else None):
+        if not isinstance(prim, dict):
+            continue
+        n_verts = _count_of(accessors, _attr(prim, "POSITION"))
+        indices = _index(prim.get("indices"))
+        n = _count_of(accessors, indices) if indices is not None else n_verts
+        mode = prim.get("mode", _GLTF_TRIANGLES)
+        verts += n_verts
+        faces += n // 3 if mode == _GLTF_TRIANGLES else max(n - 2, 0) if mode in (
+            _GLTF_STRIP, _GLTF_FAN) else 0
+    return verts, faces
+
+
+def _mesh_instances(header: dict[str, Any], n_meshes: int) -> dict[int, int]:
+    """mesh index -> how many node paths from the scene roots place it (what flattening
+    the scene makes). Refuses cyclic, too deep or exploding node graphs."""
+    nodes = _list(header.get("nodes"))
+    scenes = [s for s in _list(header.get("scenes")) if isinstance(s, dict)]
+    if scenes:
+        roots = [r for s in scenes for r in _list(s.get("nodes"))]
+    else:
+        children = {c for n in nodes if isinstance(n, dict) for c in _list(n.get("children"))}
+        roots = [i for i in range(len(nodes)) if i not in children]
+    uses: dict[int, int] = {}
+    stack = [(r, 0) for r in roots]
+    visits = 0
+    while stack:
+        i, depth = stack.pop()
+        node = nodes[i] if _index(i) is not None and i < len(nodes) else None
+        if not isinstance(node, dict):
+            continue
+        visits += 1
+        if depth > MAX_NODE_DEPTH or visits > MAX_NODE_VISITS:
+            raise UnreadableMesh(
+                f"the glTF node graph is cyclic or too large (over {MAX_NODE_DEPTH} levels or "
+                f"{MAX_NODE_VISITS} node paths)", stage=STAGE)
+        mesh = _index(node.get("mesh"))
+        if mesh is not None and mesh < n_meshes:
+            uses[mesh] = uses.get(mesh, 0) + 1
+        stack.extend((c, depth + 1) for c in _list(node.get("children")))
+    return uses
+
+
+def _check_accessors(header: dict[str, Any], accessors: list[Any], data: bytes, fmt: str,
+                     max_elements: int) -> None:
+    """Every accessor fits its bufferView, every bufferView its buffer, and the GLB's
+    buffer its BIN chunk; no accessor is longer than any allowed mesh could need."""
+    views = _list(header.get("bufferViews"))
+    buffers = _list(header.get("buffers"))
+    sizes = [_buffer_bytes(b, i, data, fmt) for i, b in enumerate(buffers)]
+    for i, view in enumerate(views):
+        if not isinstance(view, dict):
+            continue
+        buf, length = _index(view.get("buffer")), _index(view.get("byteLength")) or 0
+        end = (_index(view.get("byteOffset")) or 0) + length
+        if buf is None or buf >= len(sizes) or (sizes[buf] is not None and end > (sizes[buf] or 0)):
+            raise UnreadableMesh(f"glTF bufferView {i} ends at byte {end}, past its buffer",
+                                 stage=STAGE)
+    for i, acc in enumerate(accessors):
+        if not isinstance(acc, dict):
+            continue
+        count = _index(acc.get("count")) or 0
+        if count > 4 * max_elements:
+            raise MeshTooLarge(f"glTF accessor {i} declares {count} elements, more than any "
+                               f"mesh within the limits needs ({4 * max_elements})", stage=STAGE)
+        view_i = _index(acc.get("bufferView"))
+        view = views[view_i] if view_i is not None and view_i < len(views) else None
+        if not isinstance(view, dict) or count == 0:
+            continue
+        elem = _GLTF_COMPONENT_BYTES.get(_index(acc.get("componentType")) or 0, 4) * \
+            _GLTF_TYPE_COMPONENTS.get(str(acc.get("type")), 1)
+        stride = _index(view.get("byteStride")) or elem
+        need = (_index(acc.get("byteOffset")) or 0) + stride * (count - 1) + elem
+        if need > (_index(view.get("byteLength")) or 0):
+            raise UnreadableMesh(f"glTF accessor {i} needs {need} bytes of bufferView {view_i}, "
+                                 f"which has {view.get('byteLength')}", stage=STAGE)
+
+
+def _buffer_bytes(buf: Any, i: int, data: bytes, fmt: str) -> int | None:
+    """The checked length of glTF buffer ``i`` (None: not checkable here). A declared length
+    longer than the bytes that hold it (GLB BIN chunk, data: URI) is refused."""
+    if not isinstance(buf, dict):
+        return None
+    declared = _index(buf.get("byteLength")) or 0
+    uri = buf.get("uri")
+    if isinstance(uri, str) and uri.startswith("data:"):
+        payload = len(uri) - uri.find(",") - 1
+        held = payload * 3 // 4
+    elif uri is None and fmt == "glb" and i == 0:
+        held = _glb_bin_length(data)
+    else:
+        return None
+    if declared > held:
+        raise UnreadableMesh(f"glTF buffer {i} declares {declared} bytes but holds {held}",
+                             stage=STAGE)
+    return declared
+
+
+def _glb_bin_length(data: bytes) -> int:
+    """Length of a GLB's BIN chunk as it is in the file (declared, clipped to the bytes)."""
+    (json_len,) = struct.unpack_from("<I", data, glb.HEADER_BYTES)
+    start = glb.HEADER_BYTES + glb.CHUNK_HEADER_BYTES + json_len
+    if start + glb.CHUNK_HEADER_BYTES > len(data):
+        return 0
+    length, kind = struct.unpack_from("<II", data, start)
+    if kind != glb.CHUNK_BIN:
+        return 0
+    held = len(data) - start - glb.CHUNK_HEADER_BYTES
+    if length > held:
+        raise UnreadableMesh(f"GLB BIN chunk declares {length} bytes but the file holds {held}",
+                             stage=STAGE)
+    return int(length)
 
 
 def _check_off_counts(data: bytes, parts: list[_Part]) -> None:
@@ -362,11 +607,18 @@ def _concatenate(
 
 
 def _check_finite(verts: NDArray[np.float64]) -> None:
+    """Refuse NaN, infinite, and absurdly large coordinates (|x| > MAX_ABS_COORDINATE)."""
     bad = ~np.isfinite(verts).all(axis=1)
     if bad.any():
         raise InvalidGeometry(
             f"{int(bad.sum())} of {len(verts)} vertices have NaN or infinite coordinates "
             f"(first at index {int(np.flatnonzero(bad)[0])})", stage=STAGE,
+        )
+    biggest = float(np.abs(verts).max()) if len(verts) else 0.0
+    if biggest > MAX_ABS_COORDINATE:
+        raise InvalidGeometry(
+            f"coordinates reach {biggest:.3g}; the limit is {MAX_ABS_COORDINATE:.0e} in "
+            "absolute value (rescale the mesh, or set unit_scale)", stage=STAGE,
         )
 
 

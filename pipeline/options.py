@@ -10,19 +10,35 @@ UpAxis = Literal["auto", "+x", "-x", "+y", "-y", "+z", "-z"]
 SUPPORTED_FORMATS: tuple[str, ...] = ("obj", "stl", "ply", "off", "glb", "gltf")
 
 
-class PipelineOptions(BaseModel):
-    """Every knob of one pipeline run. Defaults work for any mesh."""
+# Bounds that keep every number meaningful (and every product of them finite).
+MAX_MESH_VERTICES = 50_000_000
+MAX_MESH_FACES = 100_000_000
+MIN_DENSITY, MAX_DENSITY = 0.01, 1.0e5  # kg/m^3: thinner than air .. 4x osmium
+MIN_TOTAL_MASS, MAX_TOTAL_MASS = 1.0e-6, 1.0e7  # kg: a milligram .. ten kilotonnes
+MIN_UNIT_SCALE = 1.0e-6  # metres per input unit: a micrometre
+MAX_SEED = 2**63 - 1
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+
+class PipelineOptions(BaseModel):
+    """Every knob of one pipeline run. Defaults work for any mesh. Every number is finite
+    and in range (NaN and infinities are refused)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     up_axis: UpAxis = Field("+y", description="Up axis of the input; 'auto' detects it.")
     unit_scale: float = Field(
-        1.0, gt=0.0, le=1000.0,
+        1.0, ge=MIN_UNIT_SCALE, le=1000.0,
         description="Metres per input unit (0.01 for centimetres, 0.0254 for inches); every "
         "output is in metres, so masses and physics follow the real size.",
     )
-    max_vertices: int = Field(500_000, ge=3, description="Refuse meshes with more vertices.")
-    max_faces: int = Field(1_000_000, ge=1, description="Refuse meshes with more faces.")
+    max_vertices: int = Field(
+        500_000, ge=3, le=MAX_MESH_VERTICES,
+        description="Refuse meshes with more vertices (the service's own limit is a ceiling).",
+    )
+    max_faces: int = Field(
+        1_000_000, ge=1, le=MAX_MESH_FACES,
+        description="Refuse meshes with more faces (the service's own limit is a ceiling).",
+    )
     min_component_share: float = Field(
         0.02, ge=0.0, le=1.0,
         description="Disconnected bodies below this share of the largest one's area are "
@@ -56,11 +72,13 @@ class PipelineOptions(BaseModel):
         "capsule", description="Ragdoll body shape."
     )
     density: float | None = Field(
-        None, gt=0.0, description="Body density in kg/m^3; overrides total_mass when set."
+        None, ge=MIN_DENSITY, le=MAX_DENSITY,
+        description="Body density in kg/m^3; overrides total_mass when set.",
     )
     total_mass: float | None = Field(
-        None, gt=0.0, description="Total ragdoll mass in kg; default scales 70 kg by volume."
+        None, ge=MIN_TOTAL_MASS, le=MAX_TOTAL_MASS,
+        description="Total ragdoll mass in kg; default scales 70 kg by volume.",
     )
     max_influences: int = Field(4, ge=1, le=4, description="Skin influences per vertex.")
     test_animation: bool = Field(True, description="Add a short limb-wave animation to the GLB.")
-    seed: int = Field(0, description="Seed for every random choice.")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="Seed for every random choice.")

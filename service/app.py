@@ -19,6 +19,7 @@ from autoragdoll.service.api.limits import BodyLimitMiddleware
 from autoragdoll.service.api.routes import artifacts, health, jobs
 from autoragdoll.service.jobstore import open_store
 from autoragdoll.service.queue import JobQueue
+from autoragdoll.service.recovery import recover_lapsed_claims
 from autoragdoll.service.retention import sweep, sweep_orphans
 from autoragdoll.service.settings import Settings
 from autoragdoll.service.storage import open_storage
@@ -26,6 +27,7 @@ from autoragdoll.service.tenants import open_access_store
 
 log = logging.getLogger(__name__)
 API_VERSION = "1.0.0"
+RECOVERY_TICKS_PER_LEASE = 3
 EXPOSED_HEADERS = ["Location", "Retry-After", "ETag", "Content-Range", "Content-Disposition",
                    "Idempotent-Replayed", "WWW-Authenticate"]
 
@@ -43,15 +45,35 @@ async def _sweep_forever(app: FastAPI) -> None:
         await asyncio.sleep(settings.sweep_interval_s)
 
 
+async def _recover_forever(app: FastAPI) -> None:
+    """Requeue jobs whose worker stopped renewing its claim, three times per lease period."""
+    settings: Settings = app.state.settings
+    failing = False
+    while True:
+        try:
+            await run_in_threadpool(recover_lapsed_claims, app.state.store, app.state.queue,
+                                    settings)
+            failing = False
+        except Exception as exc:  # retried on the next tick (a store outage, a full disk)
+            if not failing:
+                log.exception("claim recovery failed; retrying every tick")
+            else:
+                log.debug("claim recovery failed again: %s", exc)
+            failing = True
+        await asyncio.sleep(settings.lease_s / RECOVERY_TICKS_PER_LEASE)
+
+
 @contextlib.asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
-    task = asyncio.create_task(_sweep_forever(app))
+    tasks = [asyncio.create_task(_sweep_forever(app)), asyncio.create_task(_recover_forever(app))]
     try:
         yield
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -58,7 +58,8 @@ def is_job_id(value: str) -> bool:
 
 @dataclass(frozen=True, slots=True)
 class JobRecord:
-    """One job. Times are epoch seconds; ``token`` names the attempt that owns a running job.
+    """One job. Times are epoch seconds; ``token`` names the attempt that owns a running job,
+    ``lease_until`` when that claim lapses unless its worker renews it.
 
     artifacts : name -> {"size": int, "sha256": str}, set when the job succeeds
     error : the failure record of :func:`autoragdoll.service.problems.error_record`
@@ -80,9 +81,11 @@ class JobRecord:
     stage: str | None = None
     stage_index: int = 0
     stage_total: int = 0
+    stage_fraction: float = 0.0
     attempts: int = 0
     token: str = ""
     worker: str = ""
+    lease_until: float | None = None
     error: dict[str, Any] | None = None
     timings: dict[str, Any] | None = None
     artifacts: dict[str, dict[str, Any]] | None = field(default=None)
@@ -341,6 +344,7 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, id);
 CREATE INDEX IF NOT EXISTS jobs_expiry ON jobs (expires_at);
+CREATE TABLE IF NOT EXISTS ping (id INTEGER PRIMARY KEY, at REAL NOT NULL);
 """
 # Added after the first release: the tenant column (and its index) on an older file.
 _SQLITE_TENANT_COLUMN = "ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAULT ''"
@@ -476,7 +480,9 @@ class SqliteJobStore:
         return found
 
     def ping(self) -> None:
-        self._con().execute("SELECT 1").fetchone()
+        """A real write, so a store that cannot record state changes is not ready."""
+        with self._tx() as con:
+            con.execute("INSERT OR REPLACE INTO ping (id, at) VALUES (1, ?)", (time.time(),))
 
 
 def open_store(settings: Settings) -> JobStore:

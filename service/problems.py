@@ -6,6 +6,8 @@ stores the same record as a failed job's ``error``. Imports neither FastAPI nor 
 
 from __future__ import annotations
 
+import errno
+import sqlite3
 from typing import Any
 
 from autoragdoll.pipeline.errors import PipelineError
@@ -17,6 +19,9 @@ PROBLEM_TYPE_PREFIX = "urn:autoragdoll:problem:"
 SERVICE_ERRORS: dict[str, tuple[str, int]] = {
     "time-limit": ("Job exceeded its time limit", 422),
     "worker-lost": ("Worker died on every attempt", 422),
+    "resource-limit": ("Job exceeded a resource limit", 422),
+    "pipeline-crashed": ("Pipeline process crashed", 422),
+    "insufficient-storage": ("Insufficient storage", 507),
     "internal-error": ("Internal error", 500),
     "queue-unavailable": ("Job queue unavailable", 503),
     "store-unavailable": ("Job store unavailable", 503),
@@ -78,7 +83,26 @@ def error_record(exc: BaseException, *, stage: str | None = None) -> dict[str, A
             "type": problem_type(exc.code), "title": exc.title, "status": exc.status,
             "detail": exc.detail, "code": exc.code, "stage": where,
         }
+    if is_disk_full(exc):
+        return service_error("insufficient-storage", f"{type(exc).__name__}: {exc}", stage=stage)
     return service_error("internal-error", f"{type(exc).__name__}: {exc}", stage=stage)
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """True for a write that failed for lack of space (ENOSPC, EDQUOT, SQLite's "full"),
+    also when that error is the cause or context of ``exc``."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if isinstance(cur, sqlite3.OperationalError) and (
+                getattr(cur, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
+                or "database or disk is full" in str(cur)):
+            return True
+        cur = cur.__cause__ or cur.__context__
+    return False
 
 
 def service_error(code: str, detail: str, *, stage: str | None = None) -> dict[str, Any]:

@@ -18,14 +18,18 @@ import sqlite3
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
-from autoragdoll.service.settings import Settings
+from autoragdoll.service.settings import SERVE_PID_ENV, Settings
 
 log = logging.getLogger("autoragdoll.serve")
 WORKER_STOP_TIMEOUT_S = 30.0
 WORKER_RESTART_PAUSE_S = 1.0
+WORKER_RESTART_MAX_PAUSE_S = 10.0
+# A worker that ran at least this long before exiting is restarted after the shortest pause.
+WORKER_STABLE_S = 30.0
 
 
 def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -113,11 +117,17 @@ def worker_command(settings: Settings) -> list[str]:
 
 
 class WorkerSupervisor:
-    """Runs the worker subprocess and restarts it if it dies while the API is up."""
+    """Runs the worker subprocess and restarts it whenever it dies while the API is up.
+
+    The worker dies with this process (``AUTORAGDOLL_SERVE_PID``, see
+    :mod:`autoragdoll.worker.lifeline`). Nothing that fails here (a full disk while
+    re-enqueuing orphans, a worker that cannot start) ends the supervisor: it logs, waits
+    (longer after each quick failure, up to WORKER_RESTART_MAX_PAUSE_S) and tries again."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.proc: subprocess.Popen[bytes] | None = None
+        self.restarts = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="worker-supervisor", daemon=True)
 
@@ -125,14 +135,38 @@ class WorkerSupervisor:
         self._thread.start()
 
     def _run(self) -> None:
+        pause = WORKER_RESTART_PAUSE_S
         while not self._stop.is_set():
-            if self.settings.embedded:
+            started = time.monotonic()
+            try:
+                code = self._run_once()
+            except Exception:  # never let the supervisor die: log and retry
+                log.exception("worker supervisor: starting the worker failed")
+                code = None
+            if self._stop.is_set():
+                return
+            self.restarts += 1
+            quick = time.monotonic() - started < WORKER_STABLE_S
+            pause = min(pause * 2, WORKER_RESTART_MAX_PAUSE_S) if quick else WORKER_RESTART_PAUSE_S
+            log.error("worker exited with %s; restarting in %.0f s", code, pause)
+            self._stop.wait(pause)
+
+    def _run_once(self) -> int:
+        if self.settings.embedded:
+            try:
                 requeue_orphans(self.settings)
-            self.proc = subprocess.Popen(worker_command(self.settings))
-            code = self.proc.wait()
-            if not self._stop.is_set():
-                log.error("worker exited with %s; restarting", code)
-                self._stop.wait(WORKER_RESTART_PAUSE_S)
+            except Exception:  # e.g. "database or disk is full": start the worker anyway
+                log.exception("re-enqueuing orphaned jobs failed; starting the worker anyway")
+        env = {**os.environ, SERVE_PID_ENV: str(os.getpid())}
+        self.proc = subprocess.Popen(worker_command(self.settings), env=env)
+        return self.proc.wait()
+
+    def check(self) -> None:
+        """Raise unless the worker process is running (for /readyz)."""
+        if self.proc is None or self.proc.poll() is not None:
+            code = None if self.proc is None else self.proc.returncode
+            raise RuntimeError(f"the worker is not running (last exit status {code}; "
+                               f"{self.restarts} restart(s))")
 
     def stop(self) -> None:
         self._stop.set()
@@ -209,6 +243,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     supervisor = None if args.no_worker else WorkerSupervisor(settings)
     app = create_app(settings)
     if supervisor:
+        app.state.worker_check = supervisor.check
         supervisor.start()
         # uvicorn re-raises SIGTERM after its graceful shutdown, once it has put this handler
         # back: stop the worker (warm shutdown) before the process ends.

@@ -6,6 +6,7 @@ Laptop defaults: data in ``./data``, no Redis (SQLite queue and job store in the
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pydantic import Field, field_validator, model_validator
@@ -18,6 +19,19 @@ DEFAULT_RETENTION_S = 24 * 3600.0
 DEFAULT_ORPHAN_GRACE_S = 3600.0
 # Room left for multipart boundaries, headers and the options field on top of the file limit.
 MULTIPART_OVERHEAD_BYTES = 256 * 1024
+GIB = 1024 * MIB
+# Not a setting: `serve` passes its pid to its worker, which dies with it (worker/lifeline.py).
+SERVE_PID_ENV = "AUTORAGDOLL_SERVE_PID"
+AUTO_MEMORY_MIN_BYTES = 2 * GIB
+AUTO_MEMORY_MAX_BYTES = 8 * GIB
+
+
+def physical_memory_bytes() -> int:
+    """Physical memory of the machine (0 when the platform does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 class Settings(BaseSettings):
@@ -100,6 +114,25 @@ class Settings(BaseSettings):
     webhook_allow_private: bool = Field(
         False, description="Allow webhooks to private, loopback and link-local addresses.",
     )
+    max_vertices: int = Field(
+        500_000, ge=3, description="Server ceiling of a mesh's vertices; options may only lower it.",
+    )
+    max_faces: int = Field(
+        1_000_000, ge=1, description="Server ceiling of a mesh's faces; options may only lower it.",
+    )
+    memory_limit_mb: int | None = Field(
+        None, ge=256,
+        description="Address-space cap (RLIMIT_AS) of each job's pipeline process in MiB; unset = "
+        "half the machine's memory per worker process, clamped to 2-8 GiB.",
+    )
+    cpu_limit_s: float = Field(600.0, gt=0, description="CPU-time cap of each job's pipeline process.")
+    lease_s: float = Field(
+        15.0, gt=0,
+        description="A running job's claim lease, renewed by its worker; an expired claim is requeued.",
+    )
+    cancel_poll_s: float = Field(
+        0.25, gt=0, le=5, description="How often a worker checks its running job for a cancel.",
+    )
     test_stage_delay_s: float = Field(
         0.0, ge=0,
         description="TEST ONLY: seconds the worker sleeps before each stage (kill/cancel tests).",
@@ -139,6 +172,14 @@ class Settings(BaseSettings):
                 f"{self.soft_time_limit_s} / {self.hard_time_limit_s} / {self.visibility_timeout_s}"
             )
         return self
+
+    @property
+    def memory_limit_bytes(self) -> int:
+        """The pipeline process's address-space cap (``memory_limit_mb`` or the machine default)."""
+        if self.memory_limit_mb is not None:
+            return self.memory_limit_mb * MIB
+        share = physical_memory_bytes() // 2 // self.worker_concurrency
+        return int(min(max(share, AUTO_MEMORY_MIN_BYTES), AUTO_MEMORY_MAX_BYTES))
 
     @property
     def embedded(self) -> bool:

@@ -24,6 +24,7 @@ from autoragdoll.service.settings import Settings
 
 READ_CHUNK_BYTES = 256 * 1024
 INPUT_NAME = "input"
+PING_BYTES = 4096  # one page: enough to fail on a full disk
 
 
 def input_name(file_type: str) -> str:
@@ -81,7 +82,7 @@ class Storage(Protocol):
         """Ids of jobs whose blobs were last written before ``cutoff`` (epoch seconds)."""
 
     def ping(self) -> None:
-        """Raise when the storage is not writable."""
+        """Raise when the storage is not writable (a full disk included)."""
 
 
 class LocalStorage:
@@ -160,9 +161,14 @@ class LocalStorage:
         return sorted(out)
 
     def ping(self) -> None:
+        """Write (and fsync) a small file, so a full disk fails the probe."""
         fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=self.root)
-        os.close(fd)
-        os.unlink(tmp)
+        try:
+            os.write(fd, bytes(PING_BYTES))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            os.unlink(tmp)
 
 
 def open_storage(settings: Settings) -> Storage:

@@ -15,11 +15,12 @@ from pydantic import ValidationError
 
 from autoragdoll.pipeline import glb
 from autoragdoll.pipeline.errors import EmptyMesh
-from autoragdoll.pipeline.mesh_io import detect_format
+from autoragdoll.pipeline.mesh_io import check_declared_counts, check_gltf_extensions, detect_format
 from autoragdoll.pipeline.options import PipelineOptions
 
 MAX_FILENAME_CHARS = 255
 STAGE = "upload"
+MAX_DETAIL_CHARS = 200
 
 
 class InvalidUpload(ValueError):
@@ -59,8 +60,11 @@ def parse_options(raw: str | None) -> PipelineOptions:
         return PipelineOptions()
     try:
         value = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise InvalidUpload("invalid-request", f"options is not valid JSON: {exc}") from exc
+    except RecursionError as exc:
+        raise InvalidUpload("invalid-request", "options is nested too deeply") from exc
+    except ValueError as exc:  # JSONDecodeError, and integers past Python's digit limit
+        raise InvalidUpload("invalid-request",
+                            f"options is not valid JSON: {str(exc)[:MAX_DETAIL_CHARS]}") from exc
     if value is None:  # "null": the defaults, as when the field is omitted
         return PipelineOptions()
     if not isinstance(value, dict):
@@ -75,17 +79,37 @@ def parse_options(raw: str | None) -> PipelineOptions:
                             "error(s)", errors) from exc
 
 
-def check_mesh_upload(data: bytes, filename: str) -> str:
-    """The upload's format; raise the pipeline's typed error when it is cheaply refusable."""
+def apply_ceilings(options: PipelineOptions, *, max_vertices: int, max_faces: int
+                   ) -> PipelineOptions:
+    """The options under the server's mesh-size ceilings: a value the client set may only
+    lower a ceiling (422 above it); an unset one becomes the ceiling."""
+    ceilings = {"max_vertices": max_vertices, "max_faces": max_faces}
+    errors = [{"loc": ["options", name], "type": "less_than_equal",
+               "msg": f"the server allows at most {limit}; options may only lower it"}
+              for name, limit in ceilings.items()
+              if name in options.model_fields_set and getattr(options, name) > limit]
+    if errors:
+        raise InvalidUpload("invalid-request", "options exceed the server's limits", errors)
+    return options.model_copy(update={
+        name: min(getattr(options, name), limit) if name in options.model_fields_set else limit
+        for name, limit in ceilings.items()})
+
+
+def check_mesh_upload(data: bytes, filename: str, options: PipelineOptions | None = None) -> str:
+    """The upload's format; raise the pipeline's typed error when it is cheaply refusable
+    (a bad glTF header, or declared element counts over the options' caps)."""
     if not data:
         raise EmptyMesh("upload is empty (0 bytes)", stage=STAGE)
     fmt = detect_format(data, filename)
     if fmt in ("gltf", "glb"):
         check_gltf_header(data, fmt)
+    check_declared_counts(data, fmt, options or PipelineOptions(), stage=STAGE)
     return fmt
 
 
 def check_gltf_header(data: bytes, fmt: str) -> None:
-    """Refuse an incomplete GLB and any buffer or image URI that is not a base64 ``data:``
-    URI (the pipeline's own check, see :func:`autoragdoll.pipeline.glb.check_self_contained`)."""
+    """Refuse an incomplete GLB, any buffer or image URI that is not a base64 ``data:``
+    URI (the pipeline's own check, see :func:`autoragdoll.pipeline.glb.check_self_contained`),
+    and compressed geometry (Draco, meshopt)."""
     glb.check_self_contained(data, fmt, stage=STAGE)
+    check_gltf_extensions(glb.read_json(data, fmt, stage=STAGE), stage=STAGE)

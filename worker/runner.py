@@ -1,13 +1,17 @@
 """What one task delivery does with a job id: claim, load, run the pipeline, store, finish.
 
-Every state change is a compare-and-set on the job store, so a redelivered or duplicated
-task is harmless: a finished job is left alone, a newer claim supersedes an older one at
-the next stage boundary, and artifacts are overwritten atomically with identical bytes.
+The pipeline itself runs in a resource-limited child process (:mod:`autoragdoll.worker.sandbox`);
+this process keeps the store and storage, records progress, renews the claim's lease and
+kills the child on a cancel. Every state change is a compare-and-set on the job store, so a
+redelivered or duplicated task is harmless: a finished job is left alone, a live claim is
+left to its worker, a newer claim supersedes an older one within ``cancel_poll_s``, and
+artifacts are overwritten atomically with identical bytes.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import secrets
 import socket
@@ -18,7 +22,6 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from autoragdoll.pipeline.errors import Canceled
 from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.service import audit
 from autoragdoll.service.jobstore import (
     CANCELED,
@@ -31,11 +34,15 @@ from autoragdoll.service.jobstore import (
     JobRecord,
     JobStore,
 )
-from autoragdoll.service.problems import error_record, service_error
+from autoragdoll.service.problems import error_record, is_disk_full, service_error
 from autoragdoll.service.settings import Settings
 from autoragdoll.service.storage import Storage, StorageUnavailable, input_name
+from autoragdoll.worker.sandbox import ChildFailed, Limits, Progress, run_isolated
 
+log = logging.getLogger(__name__)
 TOKEN_BYTES = 8
+PROGRESS_WRITE_INTERVAL_S = 0.5
+LEASE_RENEWALS = 3  # renewals per lease period
 # Failure stages outside the pipeline: taking the job, reading its input.
 CLAIM_STAGE, LOAD_STAGE = "claim", "load-input"
 
@@ -56,6 +63,8 @@ def run_job(job_id: str, *, store: JobStore, storage: Storage, settings: Setting
         return "missing"
     if job.status in FINAL:
         return "already-" + job.status
+    if job.status == RUNNING and claim_is_live(job, time.time()):
+        return "claimed-elsewhere"  # a live worker runs it; lease recovery covers its death
     if job.attempts >= settings.max_attempts:
         detail = (f"the worker died during each of {job.attempts} attempts "
                   "(crash or hard time limit); giving up")
@@ -63,10 +72,13 @@ def run_job(job_id: str, *, store: JobStore, storage: Storage, settings: Setting
                 error=service_error("worker-lost", detail, stage=job.stage or CLAIM_STAGE))
         return "gave-up"
     token = secrets.token_hex(TOKEN_BYTES)
+    now = time.time()
     claimed = store.update(
-        job_id, expect=UNFINISHED, new_attempt=True,
+        job_id, expect={job.status}, token=job.token if job.status == RUNNING else None,
+        new_attempt=True,
         changes={"status": RUNNING, "token": token, "worker": worker_name(),
-                 "started_at": job.started_at or time.time(), "stage": None, "stage_index": 0},
+                 "started_at": job.started_at or now, "stage": None, "stage_index": 0,
+                 "stage_fraction": 0.0, "lease_until": now + settings.lease_s},
     )
     if claimed is None:
         return "not-claimed"
@@ -82,18 +94,55 @@ def _requeue(store: JobStore, job: JobRecord, token: str) -> None:
     """Give a job back to the queue when the artifact store failed under it (not the job's
     fault, so the attempt does not count); the task retries it later."""
     store.update(job.id, expect={RUNNING}, token=token, changes={
-        "status": QUEUED, "token": "", "stage": None, "stage_index": 0,
-        "attempts": max(job.attempts - 1, 0)})
+        "status": QUEUED, "token": "", "stage": None, "stage_index": 0, "stage_fraction": 0.0,
+        "lease_until": None, "attempts": max(job.attempts - 1, 0)})
+
+
+def claim_is_live(job: JobRecord, now: float) -> bool:
+    """True while a running job's claim holds: its lease has not lapsed and, when its
+    worker is a process on this host, that process is alive."""
+    if job.lease_until is not None and job.lease_until < now:
+        return False
+    host, _, pid = job.worker.rpartition(":")
+    if host == socket.gethostname() and pid.isdigit():
+        return _pid_alive(int(pid))
+    return job.lease_until is not None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def limits_of(settings: Settings) -> Limits:
+    """The pipeline process's resource caps from the settings."""
+    return Limits(memory_bytes=settings.memory_limit_bytes, cpu_s=settings.cpu_limit_s)
+
+
+def capped_options(options: PipelineOptions, settings: Settings) -> PipelineOptions:
+    """The options with max_vertices / max_faces no higher than the server's ceilings."""
+    return options.model_copy(update={
+        "max_vertices": min(options.max_vertices, settings.max_vertices),
+        "max_faces": min(options.max_faces, settings.max_faces)})
 
 
 def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
              settings: Settings) -> str:
     storage.discard_partial(job.id)
+    monitor = ClaimMonitor(job.id, token, store, settings)
     try:
         data = storage.get(job.id, input_name(job.file_type))
-        options = PipelineOptions.model_validate(job.options)
-        hook = _progress_hook(job.id, token, store, settings)
-        result = run_pipeline(MeshSource(data, job.file_type), options, progress=hook)
+        options = capped_options(PipelineOptions.model_validate(job.options), settings)
+        result = run_isolated(data, job.file_type, options, limits=limits_of(settings),
+                              on_progress=monitor.progress, watch=monitor.watch,
+                              poll_s=settings.cancel_poll_s,
+                              stage_delay_s=settings.test_stage_delay_s)
+        del data
     except Superseded:
         return "superseded"
     except Canceled:
@@ -106,14 +155,26 @@ def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
         _finish(store, job.id, token, settings, status=FAILED,
                 error=time_limit_error(settings, stage=(cur.stage if cur else None) or LOAD_STAGE))
         return "time-limit"
+    except ChildFailed as exc:  # the pipeline's typed error, a resource limit, or a crash
+        _finish(store, job.id, token, settings, status=FAILED, error=exc.record,
+                timings={"resources": exc.usage.to_dict()})
+        return "failed"
     except Exception as exc:  # every failure becomes the job's typed error record
-        cur = store.get(job.id)
-        where = (cur.stage if cur else None) or LOAD_STAGE
+        where = monitor.stage or LOAD_STAGE
         _finish(store, job.id, token, settings, status=FAILED, error=error_record(exc, stage=where))
         return "failed"
-    artifacts = _store_artifacts(job.id, result.artifacts, storage)
+    monitor.renew()
+    try:
+        artifacts = _store_artifacts(job.id, result.artifacts, storage, monitor)
+    except OSError as exc:
+        if not is_disk_full(exc):
+            raise
+        _finish(store, job.id, token, settings, status=FAILED, error=service_error(
+            "insufficient-storage", f"the artifacts could not be stored: {exc}", stage="export"))
+        return "failed"
+    timings = {**result.timings, "resources": result.usage.to_dict()}
     done = _finish(store, job.id, token, settings, status=SUCCEEDED, artifacts=artifacts,
-                   timings=dict(result.timings))
+                   timings=timings)
     return "succeeded" if done else "superseded"
 
 
@@ -140,29 +201,84 @@ def fail_unfinished(job_id: str, exc: BaseException, *, store: JobStore,
     return ("time-limit" if timed_out else "failed") if done else "left-alone"
 
 
-def _progress_hook(job_id: str, token: str, store: JobStore, settings: Settings) -> Any:
-    """Progress callback: record the stage; raise Canceled / Superseded at the boundary."""
+class ClaimMonitor:
+    """The parent side of a running attempt: records progress, renews the claim's lease,
+    and stops the run (by raising) once the job is canceled or claimed by another attempt.
 
-    def hook(stage: str, index: int, total: int, fraction: float = 0.0) -> None:
-        if settings.test_stage_delay_s and not fraction:
-            time.sleep(settings.test_stage_delay_s)
-        changes = {"stage": stage, "stage_index": index, "stage_total": total}
-        if store.update(job_id, expect={RUNNING}, token=token, changes=changes) is not None:
+    Store errors here (an outage) are logged and ridden out: the run goes on, and a lease
+    that lapses meanwhile lets recovery requeue the job."""
+
+    def __init__(self, job_id: str, token: str, store: JobStore, settings: Settings) -> None:
+        self.job_id, self.token, self.store, self.settings = job_id, token, store, settings
+        self.stage: str | None = None
+        self.failing = False
+        self.last_write = 0.0
+        self.last_lease = time.monotonic()
+
+    def progress(self, p: Progress) -> None:
+        """Record a stage change at once, fractional progress at most every 0.5 s."""
+        now = time.monotonic()
+        if p.stage == self.stage and now - self.last_write < PROGRESS_WRITE_INTERVAL_S:
             return
-        current = store.get(job_id)
-        if current is None or current.status == CANCELED:
-            raise Canceled("the job was canceled", stage=stage)
-        raise Superseded(job_id)
+        self.stage = p.stage
+        self._write({"stage": p.stage, "stage_index": p.index, "stage_total": p.total,
+                     "stage_fraction": p.fraction})
 
-    return hook
+    def watch(self) -> None:
+        """Check for a cancel or a newer claim; renew the lease when a third of it is gone."""
+        try:
+            job = self.store.get(self.job_id)
+        except SoftTimeLimitExceeded:
+            raise
+        except Exception as exc:  # an outage: keep computing
+            self._outage("read the job", exc)
+            return
+        self._check(job)
+        if time.monotonic() - self.last_lease >= self.settings.lease_s / LEASE_RENEWALS:
+            self.renew()
+
+    def renew(self) -> None:
+        """Extend the claim's lease."""
+        self._write({})
+
+    def _write(self, changes: dict[str, Any]) -> None:
+        lease = {"lease_until": time.time() + self.settings.lease_s}
+        try:
+            done = self.store.update(self.job_id, expect={RUNNING}, token=self.token,
+                                     changes={**changes, **lease})
+        except SoftTimeLimitExceeded:
+            raise
+        except Exception as exc:  # an outage (or a full disk): keep computing
+            self._outage("record progress", exc)
+            return
+        self.failing = False
+        self.last_write = self.last_lease = time.monotonic()
+        if done is None:
+            self._check(self.store.get(self.job_id))
+
+    def _outage(self, what: str, exc: Exception) -> None:
+        """Log the first store error of a streak with its traceback, the rest briefly."""
+        if self.failing:
+            log.debug("job %s: could not %s: %s", self.job_id, what, exc)
+            return
+        self.failing = True
+        log.warning("job %s: could not %s; the run goes on", self.job_id, what, exc_info=True)
+
+    def _check(self, job: JobRecord | None) -> None:
+        if job is None or job.status == CANCELED:
+            raise Canceled("the job was canceled", stage=self.stage or "unknown")
+        if job.status != RUNNING or job.token != self.token:
+            raise Superseded(self.job_id)
 
 
-def _store_artifacts(job_id: str, artifacts: dict[str, bytes], storage: Storage
-                     ) -> dict[str, dict[str, Any]]:
-    """Write every artifact atomically; returns name -> {size, sha256}."""
+def _store_artifacts(job_id: str, artifacts: dict[str, bytes], storage: Storage,
+                     monitor: ClaimMonitor) -> dict[str, dict[str, Any]]:
+    """Write every artifact atomically (renewing the claim between writes); returns
+    name -> {size, sha256}."""
     out: dict[str, dict[str, Any]] = {}
     for name, data in sorted(artifacts.items()):
         storage.put(job_id, name, data)
+        monitor.renew()
         out[name] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
     return out
 

@@ -8,6 +8,7 @@ import logging
 from typing import Any
 
 from celery import Task
+from celery.signals import worker_process_init
 
 from autoragdoll.service import webhooks
 from autoragdoll.service.jobstore import JobStore, open_store
@@ -15,7 +16,8 @@ from autoragdoll.service.queue import TASK_DELIVER_WEBHOOK, TASK_RUN_JOB
 from autoragdoll.service.storage import Storage, StorageUnavailable, open_storage
 from autoragdoll.service.tenants import AccessStore, open_access_store
 from autoragdoll.worker import runner
-from autoragdoll.worker.celery_app import app, settings
+from autoragdoll.worker.celery_app import MAIN_PID, app, settings
+from autoragdoll.worker.lifeline import die_with_parent
 
 log = logging.getLogger(__name__)
 STORAGE_RETRY_BASE_S = 1.0
@@ -52,6 +54,12 @@ def announce(job_id: str, outcome: str) -> None:
             deliver_webhook.apply_async(args=[job_id], queue=settings.queue)
     except Exception:  # the job's result stands; only its announcement is lost
         log.exception("could not queue the webhook of job %s", job_id)
+
+
+@worker_process_init.connect
+def _pool_process_dies_with_worker(**_: Any) -> None:
+    """A pool process never outlives the worker's main process (nor runs jobs unwatched)."""
+    die_with_parent(MAIN_PID)
 
 
 class JobTask(Task):

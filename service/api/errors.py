@@ -14,7 +14,7 @@ from starlette.routing import compile_path
 
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.service.api.schemas import Problem
-from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, error_record, problem
+from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, error_record, is_disk_full, problem
 from autoragdoll.service.storage import StorageUnavailable
 from autoragdoll.service.validation import InvalidUpload
 
@@ -103,5 +103,9 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _internal(_: Request, exc: Exception) -> JSONResponse:
+        if is_disk_full(exc):
+            log.error("disk full: %s", exc)
+            return problem_response(problem("insufficient-storage", "the server's disk is full"),
+                                    {"Retry-After": "5"})
         log.exception("unhandled error", exc_info=exc)
         return problem_response(problem("internal-error", f"{type(exc).__name__}"))

@@ -42,6 +42,8 @@ class JobError(BaseModel):
     detail: str
     code: str
     stage: str
+    limit: str | None = Field(None, description="For code resource-limit: which limit, "
+                              "memory or cpu_time.")
 
 
 class WebhookDelivery(BaseModel):
@@ -74,7 +76,8 @@ class JobPublic(BaseModel):
     size: int = Field(description="Upload size in bytes.")
     options: dict[str, Any]
     stage: str | None = Field(description="Current (or last started) pipeline stage.")
-    progress: float = Field(ge=0.0, le=1.0, description="Share of stages started.")
+    progress: float = Field(ge=0.0, le=1.0, description="Share of the pipeline done: finished "
+                            "stages plus the running stage's reported fraction.")
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
@@ -120,7 +123,7 @@ def job_public(job: JobRecord) -> JobPublic:
     if job.status == SUCCEEDED:
         progress = 1.0
     elif job.stage_total:
-        progress = min(1.0, job.stage_index / job.stage_total)
+        progress = min(1.0, (job.stage_index + job.stage_fraction) / job.stage_total)
     else:
         progress = 0.0
     return JobPublic(

@@ -299,6 +299,15 @@ def sample_bytes(kind: str = "humanoid", *, segments: int = 12, file_type: str =
     return data.encode() if isinstance(data, str) else bytes(data)
 
 
+SLOW_SEGMENTS = 160  # ~194k vertices: seconds of CPU, about a GB of memory
+
+
+@functools.cache
+def slow_mesh() -> bytes:
+    """A humanoid big enough to pass a small time, CPU or memory limit (OBJ bytes)."""
+    return sample_bytes("humanoid", segments=SLOW_SEGMENTS)
+
+
 def submit(client: Any, data: bytes, filename: str = "figure.obj",
            options: dict[str, Any] | None = None) -> Any:
     form = {"options": json.dumps(options)} if options is not None else {}

@@ -5,14 +5,13 @@ its job instead of leaving it ``running``."""
 
 from __future__ import annotations
 
-import functools
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 from celery.exceptions import TimeLimitExceeded
-from service_stack import FINAL, Stack, sample_bytes, submit, wait_status
+from service_stack import FINAL, Stack, sample_bytes, slow_mesh, submit, wait_status
 
 from autoragdoll.service.jobstore import (
     FAILED,
@@ -27,22 +26,15 @@ from autoragdoll.service.problems import problem_type
 from autoragdoll.service.settings import Settings
 from autoragdoll.worker.runner import fail_unfinished
 
-SOFT_LIMIT_S = 1.0
-HARD_LIMIT_S = 6.0
+SOFT_LIMIT_S = 4.0  # the small mesh must finish under it on a busy 2-core machine
+HARD_LIMIT_S = 10.0
 # So close to the soft limit that the pool process is mostly killed before the runner can
 # record the failure; the worker's main process then records it (JobTask.on_failure).
-TIGHT_HARD_LIMIT_S = 1.001
-# About 4 s of real pipeline work on this machine: well past the soft limit.
-SLOW_SEGMENTS = 100
+TIGHT_HARD_LIMIT_S = SOFT_LIMIT_S + 0.001
 SMALL_MESH = sample_bytes("humanoid", segments=8)
 NO_REDELIVERY_WAIT_S = 1.5
 # The limits count from the task's start; started_at is stamped a little later, at the claim.
 CLAIM_SLACK_S = 0.2
-
-
-@functools.cache
-def slow_mesh() -> bytes:
-    return sample_bytes("humanoid", segments=SLOW_SEGMENTS)
 
 
 def record(stack: Stack, job_id: str) -> JobRecord:

@@ -18,6 +18,7 @@ from autoragdoll.service.problems import problem
 router = APIRouter(prefix="/v1/jobs/{job_id}/artifacts", tags=["artifacts"])
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
 ARTIFACT_MAX_AGE_S = 3600
+MAX_POSITION_DIGITS = 19
 NAME_DESCRIPTION = "One of: " + ", ".join(ARTIFACT_MEDIA_TYPES)
 
 
@@ -30,21 +31,30 @@ def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
     match = _RANGE.match(header.strip()) if header else None
     if match is None or match.group(0) == "bytes=-":
         return None
-    first, last = match.groups()
-    if first:
-        start = int(first)
-        end = min(int(last), size - 1) if last else size - 1
-        if last and int(last) < start:
+    first, last = (_position(g) for g in match.groups())
+    if first is not None:
+        start = first
+        end = min(last, size - 1) if last is not None else size - 1
+        if last is not None and last < start:
             return None
     else:
-        start, end = max(0, size - int(last)), size - 1
-        if int(last) == 0:
+        assert last is not None
+        start, end = max(0, size - last), size - 1
+        if last == 0:
             start = size
     if start >= size:
         raise ProblemError(problem("http-error", f"range {header!r} is outside the {size}-byte file",
                                    status=416, title="Range not satisfiable"),
                            {"Content-Range": f"bytes */{size}"})
     return start, end
+
+
+def _position(digits: str) -> int | None:
+    """A byte position of a Range header; past MAX_POSITION_DIGITS digits it is only "huge"
+    (no file is that long, and Python refuses to convert over 4,300 digits)."""
+    if not digits:
+        return None
+    return int(digits) if len(digits) <= MAX_POSITION_DIGITS else 10**MAX_POSITION_DIGITS
 
 
 @router.get(

@@ -1,10 +1,11 @@
-"""/healthz (the process is up) and /readyz (broker, job store and storage reachable)."""
+"""/healthz (the process is up) and /readyz (broker, job store and storage reachable and
+writable; under ``serve``, its worker process running)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 
 from autoragdoll.service.api.deps import QueueDep, StorageDep, StoreDep
@@ -21,11 +22,16 @@ def healthz() -> Health:
 
 
 @router.get("/readyz", response_model=Health, responses=problem_responses(503),
-            summary="Readiness: broker, job store and storage reachable")
-async def readyz(store: StoreDep, storage: StorageDep, queue: QueueDep) -> Health:
+            summary="Readiness: broker, job store and storage reachable and writable, and "
+                    "(under `serve`) its worker running")
+async def readyz(request: Request, store: StoreDep, storage: StorageDep, queue: QueueDep
+                 ) -> Health:
     checks: dict[str, str] = {}
     probes: dict[str, Callable[[], None]] = {
         "store": store.ping, "storage": storage.ping, "broker": queue.ping}
+    worker_check = getattr(request.app.state, "worker_check", None)
+    if worker_check is not None:
+        probes["worker"] = worker_check
     for name, probe in probes.items():
         try:
             await run_in_threadpool(probe)

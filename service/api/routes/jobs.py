@@ -35,10 +35,15 @@ from autoragdoll.service.jobstore import (
     OverCap,
     new_job_id,
 )
-from autoragdoll.service.problems import problem, service_error
-from autoragdoll.service.storage import input_name
+from autoragdoll.service.problems import is_disk_full, problem, service_error
+from autoragdoll.service.storage import StorageUnavailable, input_name
 from autoragdoll.service.tenants import MAX_IDEMPOTENCY_KEY_CHARS, AccessStore, IdempotencyEntry
-from autoragdoll.service.validation import check_filename, check_mesh_upload, parse_options
+from autoragdoll.service.validation import (
+    apply_ceilings,
+    check_filename,
+    check_mesh_upload,
+    parse_options,
+)
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 log = logging.getLogger(__name__)
@@ -91,7 +96,8 @@ def job_json_response(job: JobRecord, request: Request, settings: SettingsDep,
 
 @router.post(
     "", status_code=202, response_model=JobPublic,
-    responses={200: JOB_RESPONSE, **problem_responses(400, 408, 409, 413, 415, 422, 429, 503)},
+    responses={200: JOB_RESPONSE, **problem_responses(400, 408, 409, 413, 415, 422, 429, 503,
+                                                      507)},
     summary="Upload a mesh and queue a pipeline run",
 )
 async def create_job(
@@ -105,14 +111,15 @@ async def create_job(
     idempotency_key: Annotated[str | None, Header(description=IDEMPOTENCY_DESCRIPTION)] = None,
 ) -> Response:
     filename = check_filename(file.filename)
-    opts = parse_options(options)
+    opts = apply_ceilings(parse_options(options), max_vertices=settings.max_vertices,
+                          max_faces=settings.max_faces)
     callback = _check_callback(callback_url, settings)
     key = _check_idempotency_key(idempotency_key)
     data = await file.read(settings.max_upload_bytes + 1)
     if len(data) > settings.max_upload_bytes:
         raise ProblemError(problem("content-too-large",
                                    f"file exceeds the {settings.max_upload_bytes}-byte limit"))
-    fmt = await run_in_threadpool(check_mesh_upload, data, filename)
+    fmt = await run_in_threadpool(check_mesh_upload, data, filename, opts)
     job = JobRecord(id=new_job_id(), status=QUEUED, filename=filename, file_type=fmt,
                     size=len(data), options=opts.model_dump(mode="json"), created_at=time.time(),
                     tenant=principal.tenant, key_id=principal.key_id, client=principal.client,
@@ -191,8 +198,17 @@ def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageD
     The store enforces the admission limits atomically as it writes the record (the access
     middleware checked them once before the body arrived). When the record is not written
     the input is deleted again (the orphan sweep of :mod:`autoragdoll.service.retention`
-    catches what a crash between the two steps leaves)."""
-    storage.put_file(job.id, input_name(job.file_type), upload)
+    catches what a crash between the two steps leaves). A full disk answers 507 and leaves
+    no job behind."""
+    try:
+        storage.put_file(job.id, input_name(job.file_type), upload)
+    except StorageUnavailable:
+        raise
+    except OSError as exc:
+        if not is_disk_full(exc):
+            raise
+        storage.delete(job.id)
+        raise _insufficient_storage(settings, "the upload could not be stored") from exc
     try:
         store.create(job, caps(settings))
     except OverCap as exc:  # the queue filled while the body arrived
@@ -201,6 +217,8 @@ def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageD
     except Exception as exc:  # store down: no job exists, so neither may its input
         log.exception("recording job %s failed", job.id)
         storage.delete(job.id)
+        if is_disk_full(exc):
+            raise _insufficient_storage(settings, "the job could not be recorded") from exc
         raise ProblemError(problem("store-unavailable", "the job store is unreachable"),
                            {"Retry-After": str(settings.retry_after_s)}) from exc
     audit.job_changed(job, before=None, actor="api")
@@ -208,6 +226,8 @@ def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageD
         queue.enqueue(job.id)
     except Exception as exc:  # broker down: the job must not stay queued forever
         log.exception("enqueue of %s failed", job.id)
+        if is_disk_full(exc) and _withdraw(job.id, store, storage):
+            raise _insufficient_storage(settings, "the job could not be queued") from exc
         now = time.time()
         failed = store.update(job.id, expect={QUEUED}, changes={
             "status": FAILED, "finished_at": now, "expires_at": now + settings.retention_s,
@@ -217,6 +237,23 @@ def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageD
             audit.job_changed(failed, before=QUEUED, actor="api")
         raise ProblemError(problem("queue-unavailable", "the job queue is unreachable"),
                            {"Retry-After": str(settings.retry_after_s)}) from exc
+
+
+def _withdraw(job_id: str, store: StoreDep, storage: StorageDep) -> bool:
+    """Delete a job that was never queued; False when even that fails."""
+    try:
+        store.delete(job_id)
+    except Exception:  # the caller records it as failed instead
+        log.exception("withdrawing job %s failed", job_id)
+        return False
+    storage.delete(job_id)
+    return True
+
+
+def _insufficient_storage(settings: SettingsDep, what: str) -> ProblemError:
+    return ProblemError(problem("insufficient-storage", f"{what}: the server's disk is full; "
+                                "nothing was kept, retry later"),
+                        {"Retry-After": str(settings.retry_after_s)})
 
 
 @router.get("/{job_id}", response_model=JobPublic, responses={
