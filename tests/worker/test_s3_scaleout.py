@@ -125,17 +125,20 @@ def test_worker_killed_while_uploading_leaves_no_partial_object(
         return ([n for n in names if n in ARTIFACTS],
                 [n for n in names if n.startswith(".tmp-")])
 
-    def mid_upload() -> tuple[list[str], list[str]] | None:
+    def unpublished(temps: list[str], published: list[str]) -> list[str]:
+        """Temp keys whose artifact is not published yet (not one copied, being deleted)."""
+        return [t for t in temps if t.split("-", 2)[2] not in published]
+
+    def mid_upload() -> bool:
         published, temps = job_keys()
-        return (published, temps) if published and temps else None
+        return bool(published and unpublished(temps, published))
 
     wait_for(mid_upload, 120, interval=0.05, what="an artifact under its temporary key")
     first = record(stack, job_id)
     os.kill(pool_pid(first), signal.SIGKILL)
     published, temps = job_keys()
-    assert temps and 0 < len(published) < len(ARTIFACTS), (published, temps)
-    for temp in temps:  # the artifact being uploaded is not visible under its name
-        assert temp.split("-", 2)[2] not in published, temp
+    # the artifact being uploaded is not visible under its name
+    assert unpublished(temps, published) and 0 < len(published) < len(ARTIFACTS), (published, temps)
     assert stack.storage.names(job_id) == sorted(["input.obj", *published])
     for name in published:  # what is visible is whole
         if name != "timings.json":
