@@ -110,6 +110,7 @@ class S3Storage:
 
     def _keys(self, prefix: str) -> Iterator[dict[str, Any]]:
         """Every object under ``prefix`` (ListObjectsV2 pages)."""
+        self.ensure_bucket()
         with translated(f"list {prefix}"):
             pages = self.client.get_paginator("list_objects_v2").paginate(
                 Bucket=self.bucket, Prefix=prefix)
@@ -118,7 +119,8 @@ class S3Storage:
 
     # writing ---------------------------------------------------------------------------
     def ensure_bucket(self) -> None:
-        """Create the bucket when it does not exist yet (checked once per process, one try)."""
+        """Create the bucket when it does not exist yet (checked once per process, one try),
+        so a fresh store lists as empty instead of failing."""
         if self._bucket_ok:
             return
         with translated(f"bucket {self.bucket}"):
@@ -170,11 +172,13 @@ class S3Storage:
     # reading ---------------------------------------------------------------------------
     def get(self, job_id: str, name: str) -> bytes:
         key = self.key(job_id, name)
+        self.ensure_bucket()
         with translated(f"get {key}"):
             return bytes(self.client.get_object(Bucket=self.bucket, Key=key)["Body"].read())
 
     def size(self, job_id: str, name: str) -> int:
         key = self.key(job_id, name)
+        self.ensure_bucket()
         with translated(f"head {key}"):
             return int(self.client.head_object(Bucket=self.bucket, Key=key)["ContentLength"])
 
@@ -188,6 +192,7 @@ class S3Storage:
         """A ranged GET of the object (sent at once, so an unreachable store raises here),
         streamed in chunks."""
         key = self.key(job_id, name)
+        self.ensure_bucket()
         with translated(f"get {key} bytes {start}-{end}"):
             body = self.client.get_object(Bucket=self.bucket, Key=key,
                                           Range=f"bytes={start}-{end}")["Body"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import secrets
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,13 +34,22 @@ def storage(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Storage]
         yield LocalStorage(tmp_path / "jobs")
         return
     endpoint = request.getfixturevalue("s3_endpoint")
-    kwargs = s3_kwargs(endpoint)
+    kwargs = s3_kwargs(endpoint, bucket="ardt-" + secrets.token_hex(6))  # fresh bucket
     settings = Settings(data_dir=tmp_path / "data", s3_part_bytes=5 * MIB, **kwargs)
     s3 = open_storage(settings)
     assert isinstance(s3, S3Storage)
     yield s3
     delete_all(endpoint, kwargs["artifact_store"])
     assert not (tmp_path / "data").exists(), "the S3 backend wrote to the data dir"
+
+
+def test_fresh_store_is_empty(storage: Storage) -> None:
+    """Before anything is written (S3: the bucket does not exist yet) the store lists empty."""
+    assert storage.names(JOB) == []
+    assert storage.jobs_before(time.time() + 60) == []
+    storage.discard_partial(JOB)
+    with pytest.raises(FileNotFoundError):
+        storage.get(JOB, "input.obj")
 
 
 def test_blobs_round_trip_with_ranges_listing_and_deletion(storage: Storage) -> None:
