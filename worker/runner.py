@@ -41,7 +41,7 @@ from autoragdoll.worker.sandbox import ChildFailed, Limits, Progress, run_isolat
 
 log = logging.getLogger(__name__)
 TOKEN_BYTES = 8
-PROGRESS_WRITE_INTERVAL_S = 0.5
+PROGRESS_WRITE_INTERVAL_S = 0.2
 LEASE_RENEWALS = 3  # renewals per lease period
 # Failure stages outside the pipeline: taking the job, reading its input.
 CLAIM_STAGE, LOAD_STAGE = "claim", "load-input"
@@ -216,7 +216,7 @@ class ClaimMonitor:
         self.last_lease = time.monotonic()
 
     def progress(self, p: Progress) -> None:
-        """Record a stage change at once, fractional progress at most every 0.5 s."""
+        """Record a stage change at once, fractional progress at most every 0.2 s."""
         now = time.monotonic()
         if p.stage == self.stage and now - self.last_write < PROGRESS_WRITE_INTERVAL_S:
             return

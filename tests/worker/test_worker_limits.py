@@ -176,3 +176,21 @@ def test_hostile_files_past_the_upload_end_typed_and_the_worker_survives(
         resources = (record(stack, ids[name]).timings or {}).get("resources")
         assert resources and resources["peak_rss_bytes"] < 3072 * 1024 * 1024, (name, resources)
     assert stack.worker.proc is not None and stack.worker.proc.poll() is None
+
+
+def test_fractional_progress_of_a_long_stage_reaches_the_job_status(make_stack: Any) -> None:
+    """A big mesh's long stages (skinning, refinement) report fractions; a client polling
+    the job sees progress between two stage boundaries, and it never goes back."""
+    stack = make_stack()
+    job_id = submit(stack.http, slow_mesh(), "slow.obj").json()["id"]
+    seen: list[tuple[str, float]] = []
+    while (job := stack.http.get(f"/v1/jobs/{job_id}").json())["status"] in ("queued", "running"):
+        if job["status"] == "running" and job["stage"]:
+            seen.append((job["stage"], job["progress"]))
+        time.sleep(0.02)
+    assert job["status"] == "succeeded", job
+    total = record(stack, job_id).stage_total
+    mid = [(s, p) for s, p in seen if 1e-6 < (p * total) % 1.0 < 1 - 1e-6]
+    assert mid, f"no fractional progress among {sorted(set(seen))}"
+    progress = [p for _, p in seen]
+    assert progress == sorted(progress)
