@@ -110,6 +110,20 @@ def _header(scope: Scope, name: bytes) -> str | None:
     return None
 
 
+def reached_on_loopback(scope: Scope) -> bool:
+    """False when the request came in on a non-loopback address, whatever the settings say
+    (``uvicorn --host 0.0.0.0`` launched by hand): open mode never serves such a request.
+    A unix socket or an in-process test client (no IP address) counts as local."""
+    server = scope.get("server")
+    if not server:
+        return True
+    try:
+        ipaddress.ip_address(str(server[0]).strip("[]"))
+    except ValueError:
+        return True
+    return is_loopback(str(server[0]))
+
+
 def client_address(scope: Scope) -> str:
     client = scope.get("client")
     return f"{client[0]}:{client[1]}" if client else ""
@@ -166,7 +180,8 @@ class AccessMiddleware:
                       ) -> Principal | tuple[dict[str, Any], dict[str, str]]:
         client = client_address(scope)
         header = _header(scope, b"authorization")
-        if header is None and self.open_allowed and not self.keys.any_active(now):
+        if (header is None and self.open_allowed and reached_on_loopback(scope)
+                and not self.keys.any_active(now)):
             return open_principal(client)
         scheme, _, token = (header or "").partition(" ")
         parts = split_key(token.strip()) if scheme.lower() == "bearer" else None
@@ -174,6 +189,9 @@ class AccessMiddleware:
         if parts is None or key is None or not key.active or not secret_matches(key, parts[1]):
             why = ("send Authorization: Bearer <API key>" if header is None
                    else "the API key is malformed, unknown or revoked")
+            if header is None and self.open_allowed and not reached_on_loopback(scope):
+                why += (" (without keys this service answers only on loopback; create one with "
+                        "`autoragdoll keys create --tenant NAME`)")
             return (problem("unauthorized", why),
                     {"WWW-Authenticate": 'Bearer realm="autoragdoll"'})
         return Principal(tenant=key.tenant, key_id=key.id, admin=key.admin, client=client)

@@ -293,3 +293,14 @@ def test_serve_on_a_public_address_without_keys_exits_with_the_reason(tmp_path: 
     assert done.returncode != 0
     assert "refusing to start" in done.stderr and "keys create" in done.stderr
     assert "0.0.0.0" in done.stderr
+
+
+def test_open_mode_never_serves_a_request_that_came_in_on_a_public_address() -> None:
+    from autoragdoll.service.api.auth import reached_on_loopback
+
+    assert reached_on_loopback({"server": ("127.0.0.1", 8000)})
+    assert reached_on_loopback({"server": ("::1", 8000)})
+    assert reached_on_loopback({"server": None})  # unix socket
+    assert reached_on_loopback({"server": ("testserver", 80)})  # in-process client
+    assert not reached_on_loopback({"server": ("10.0.0.5", 8000)})
+    assert not reached_on_loopback({"server": ("0.0.0.0", 8000)})
