@@ -196,3 +196,32 @@ def test_full_disk_answers_507_and_recovers_when_space_returns(
             assert done["status"] == "succeeded", done
     finally:
         kill_tree(server)
+
+
+def test_the_supervisor_survives_a_failing_requeue_and_restarts_the_worker(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A full disk made `requeue_orphans` raise and the worker exit; the supervisor logs,
+    starts the worker anyway and restarts it each time it dies (with a growing pause)."""
+    import sqlite3
+
+    from autoragdoll.service import serve as serve_module
+    from autoragdoll.service.settings import Settings
+
+    def full(_: Any) -> list[str]:
+        raise sqlite3.OperationalError("database or disk is full")
+
+    monkeypatch.setattr(serve_module, "requeue_orphans", full)
+    monkeypatch.setattr(serve_module, "WORKER_RESTART_PAUSE_S", 0.05)
+    monkeypatch.setattr(serve_module, "worker_command",
+                        lambda _: [sys.executable, "-c", "import sys; sys.exit(3)"])
+    supervisor = serve_module.WorkerSupervisor(Settings(data_dir=tmp_path))
+    supervisor.start()
+    try:
+        wait_for(lambda: supervisor.restarts >= 3, 10, what="three worker restarts")
+        assert supervisor._thread.is_alive()
+        wait_for(lambda: supervisor.proc is not None and supervisor.proc.poll() is not None,
+                 5, what="a dead worker")
+        with pytest.raises(RuntimeError, match="not running"):  # what /readyz reports
+            supervisor.check()
+    finally:
+        supervisor.stop()

@@ -76,13 +76,27 @@ def test_a_job_past_a_resource_limit_fails_typed_and_the_worker_keeps_serving(
     assert stack.worker.proc is not None and stack.worker.proc.poll() is None
 
 
-def test_cancel_of_a_running_job_kills_its_computation_and_frees_the_worker(
+def test_progress_moves_within_a_stage_and_cancel_kills_the_run_and_frees_the_worker(
         make_stack: Any) -> None:
+    """A big mesh's long stages report fractions that a polling client sees (never going
+    back); DELETE then kills the computation and the worker takes the next job within 2 s."""
     stack = make_stack(cancel_poll_s=0.1)
     slow = submit(stack.http, slow_mesh(), "slow.obj").json()["id"]
     after = submit(stack.http, SMALL_MESH).json()["id"]
-    running = wait_for(lambda: (j := record(stack, slow)).status == RUNNING
-                       and j.stage_index >= 1 and j, 120, what="the slow job mid-pipeline")
+    seen: list[float] = []
+
+    def mid_stage() -> bool:
+        job = stack.http.get(f"/v1/jobs/{slow}").json()
+        assert job["status"] in ("queued", "running"), job
+        if job["status"] == "running" and job["stage"]:
+            seen.append(job["progress"])
+            total = record(stack, slow).stage_total
+            return 1e-6 < (job["progress"] * total) % 1.0 < 1 - 1e-6
+        return False
+
+    wait_for(mid_stage, 120, interval=0.02, what="fractional progress of the slow job")
+    assert seen == sorted(seen), seen
+    running = record(stack, slow)
     pool = pool_pid(running)
     (pipeline_pid,) = wait_for(lambda: children(pool), 10, what="the pipeline process")
     start = time.monotonic()
@@ -176,21 +190,3 @@ def test_hostile_files_past_the_upload_end_typed_and_the_worker_survives(
         resources = (record(stack, ids[name]).timings or {}).get("resources")
         assert resources and resources["peak_rss_bytes"] < 3072 * 1024 * 1024, (name, resources)
     assert stack.worker.proc is not None and stack.worker.proc.poll() is None
-
-
-def test_fractional_progress_of_a_long_stage_reaches_the_job_status(make_stack: Any) -> None:
-    """A big mesh's long stages (skinning, refinement) report fractions; a client polling
-    the job sees progress between two stage boundaries, and it never goes back."""
-    stack = make_stack()
-    job_id = submit(stack.http, slow_mesh(), "slow.obj").json()["id"]
-    seen: list[tuple[str, float]] = []
-    while (job := stack.http.get(f"/v1/jobs/{job_id}").json())["status"] in ("queued", "running"):
-        if job["status"] == "running" and job["stage"]:
-            seen.append((job["stage"], job["progress"]))
-        time.sleep(0.02)
-    assert job["status"] == "succeeded", job
-    total = record(stack, job_id).stage_total
-    mid = [(s, p) for s, p in seen if 1e-6 < (p * total) % 1.0 < 1 - 1e-6]
-    assert mid, f"no fractional progress among {sorted(set(seen))}"
-    progress = [p for _, p in seen]
-    assert progress == sorted(progress)
