@@ -81,4 +81,8 @@ class PipelineOptions(BaseModel):
     )
     max_influences: int = Field(4, ge=1, le=4, description="Skin influences per vertex.")
     test_animation: bool = Field(True, description="Add a short limb-wave animation to the GLB.")
+    debug_images: bool = Field(
+        False, description="Also return the stage pictures as PNG artifacts debug_<picture>.png "
+        "(silhouette, triangulation, chordal_axis, skeleton, decomposition, joint_segments, bodies).",
+    )
     seed: int = Field(0, ge=0, le=MAX_SEED, description="Seed for every random choice.")

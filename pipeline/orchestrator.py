@@ -12,6 +12,7 @@ from autoragdoll.pipeline import (
     projection,
     ragdoll,
     refinement,
+    render,
     silhouette,
     skeleton,
     skinning,
@@ -36,7 +37,9 @@ STAGES: dict[str, str] = {
     "skinning": "(not in Table 1)",
     "ragdoll": "Ragdoll creation",
     "export": "(not in Table 1)",
+    "debug_images": "(not in Table 1)",
 }
+OPTIONAL_STAGES = ("debug_images",)
 
 
 
@@ -62,7 +65,8 @@ def run_pipeline(
     :class:`autoragdoll.pipeline.errors.Canceled` from it stops the run at that check.
     """
     opts = options or PipelineOptions()
-    timer = StageTimer(progress, total=len(STAGES))
+    skipped = sum(1 for name in OPTIONAL_STAGES if not getattr(opts, name))
+    timer = StageTimer(progress, total=len(STAGES) - skipped)
     with timer.stage("mesh_loading"):
         mesh = mesh_io.to_metres(
             source
@@ -121,6 +125,12 @@ def run_pipeline(
             "rigged.glb": gltf.export_glb(mesh, skel, skin, doll, options=opts),
         }
     diagnostics = _diagnostics(mesh, proj, tri, axis, curve, skel, doll)
+    if opts.debug_images:
+        with timer.stage("debug_images"):
+            artifacts.update(render.debug_pngs(PipelineResult(
+                mesh=mesh, projection=proj, silhouette=sil, triangulation=tri, axis=axis,
+                curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
+                artifacts={}, timings={}, diagnostics=diagnostics)))
     timings = {"stages": dict(timer.stages), "total": timer.total}
     artifacts["timings.json"] = documents.dumps(
         {**timings, "report_table1": {k: STAGES[k] for k in timer.stages}}

@@ -701,6 +701,21 @@ def result_scenes(result: PipelineResult) -> dict[str, Scene]:
     return scenes
 
 
+DEBUG_PICTURES: tuple[str, ...] = ("silhouette", "triangulation", "chordal_axis", "skeleton",
+                                   "decomposition", "joint_segments", "bodies")
+
+
+def debug_artifact_name(stem: str) -> str:
+    """Artifact name of a stage picture as PNG."""
+    return f"debug_{stem}.png"
+
+
+def debug_pngs(result: PipelineResult) -> dict[str, bytes]:
+    """Every stage picture of a run as PNG bytes, by artifact name."""
+    return {debug_artifact_name(stem): scene_to_png(scene)
+            for stem, scene in result_scenes(result).items()}
+
+
 def render_all(result: PipelineResult, outdir: Path, *, png: bool = False) -> list[Path]:
     """Write every stage picture of a run as ``<stage>.svg`` (and ``.png``) into ``outdir``.
 

@@ -16,7 +16,7 @@ from autoragdoll.service import audit
 from autoragdoll.service.api import errors
 from autoragdoll.service.api.auth import AccessMiddleware, refuse_unprotected_start
 from autoragdoll.service.api.limits import BodyLimitMiddleware
-from autoragdoll.service.api.routes import artifacts, health, jobs
+from autoragdoll.service.api.routes import artifacts, events, health, jobs, meta, ui
 from autoragdoll.service.jobstore import open_store
 from autoragdoll.service.queue import JobQueue
 from autoragdoll.service.recovery import recover_lapsed_claims
@@ -82,7 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     Raises SystemExit when ``settings.host`` is not loopback and no API key exists."""
     cfg = settings or Settings()
     app = FastAPI(
-        title="autoragdoll", version=API_VERSION, lifespan=_lifespan,
+        title="autoragdoll", version=API_VERSION, lifespan=_lifespan, docs_url=None, redoc_url=None,
         description="Upload a mesh; get back an animation skeleton, a rigged glTF, a physics "
                     "ragdoll (JSON and MJCF) and stage timings. Jobs run on a queue.",
     )
@@ -104,9 +104,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             CORSMiddleware, allow_origins=cfg.cors_origins, allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["*"], expose_headers=EXPOSED_HEADERS,
         )
+    app.include_router(events.router)  # before jobs: /v1/jobs/{id}/events
     app.include_router(jobs.router)
     app.include_router(artifacts.router)
     app.include_router(health.router)
+    app.include_router(meta.router)
+    ui.install(app)
     install_openapi(app)
     return app
 

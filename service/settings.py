@@ -79,6 +79,12 @@ class Settings(BaseSettings):
     cors_origins: list[str] = Field(
         default_factory=list, description='Allowed CORS origins, JSON list, e.g. ["*"].'
     )
+    events_poll_s: float = Field(
+        0.25, gt=0, le=60, description="How often an event stream reads the job store."
+    )
+    events_max_s: float = Field(
+        300.0, gt=0, description="Longest life of one event stream (clients reconnect)."
+    )
     host: str = Field("127.0.0.1", description="Bind address of `autoragdoll serve`.")
     port: int = Field(8000, ge=0, le=65535, description="Port of `autoragdoll serve`.")
     require_keys: bool = Field(

@@ -7,6 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+from autoragdoll.pipeline.render import DEBUG_PICTURES, debug_artifact_name
 from autoragdoll.service.jobstore import SUCCEEDED, JobRecord
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -18,6 +19,8 @@ ARTIFACT_MEDIA_TYPES: dict[str, str] = {
     "skeleton.json": "application/json",
     "timings.json": "application/json",
     "diagnostics.json": "application/json",
+    # with the option debug_images:
+    **{debug_artifact_name(stem): "image/png" for stem in DEBUG_PICTURES},
 }
 
 

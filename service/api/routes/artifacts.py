@@ -60,7 +60,8 @@ def _position(digits: str) -> int | None:
 @router.get(
     "/{name}",
     responses={200: {"description": "The artifact", "content": {
-        "model/gltf-binary": {}, "application/json": {}, "application/xml": {}}},
+        "model/gltf-binary": {}, "application/json": {}, "application/xml": {},
+        "image/png": {}}},
         206: {"description": "Partial content (Range)"},
         304: {"description": "Not modified (If-None-Match)"},
         **problem_responses(404, 409, 416, 422)},
