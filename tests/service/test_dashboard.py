@@ -164,7 +164,7 @@ def test_upload_through_the_page_and_inspect_the_rig(tab: Page, server: ApiServe
     assert stats["skeletonBones"] == stats["joints"] == len(skeleton["joints"])
     assert stats["bodies"] == len(doll["bodies"])
     assert stats["cones"] == len(doll["constraints"])
-    full = tab.shot("01_viewer_all_layers")
+    tab.shot("01_viewer_all_layers")
 
     pixels = _canvas_pixels(page)
     assert pixels.std() > MIN_PIXEL_STD, f"canvas looks blank (std {pixels.std():.1f})"
