@@ -705,9 +705,12 @@ DEBUG_PICTURES: tuple[str, ...] = ("silhouette", "triangulation", "chordal_axis"
                                    "decomposition", "joint_segments", "bodies")
 
 
+DEBUG_PREFIX = "debug_"
+
+
 def debug_artifact_name(stem: str) -> str:
     """Artifact name of a stage picture as PNG."""
-    return f"debug_{stem}.png"
+    return f"{DEBUG_PREFIX}{stem}.png"
 
 
 def debug_pngs(result: PipelineResult) -> dict[str, bytes]:

@@ -47,7 +47,6 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("rig", help="rig a mesh: skeleton, skin, ragdoll and timings into OUTDIR")
     r.add_argument("input", type=Path)
     r.add_argument("-o", "--outdir", required=True, type=Path)
-    r.add_argument("--debug-images", action="store_true", help="also render the stage pictures")
     add_option_flags(r)
     r.set_defaults(func=_cmd_rig)
     t = sub.add_parser("retarget", help="play a humanoid clip from CLIP.glb on the humanoid "
@@ -128,12 +127,18 @@ def _cmd_rig(args: argparse.Namespace) -> int:
     result = run_pipeline(MeshSource(data, path.suffix.lower().lstrip(".")), opts)
     out: Path = args.outdir
     out.mkdir(parents=True, exist_ok=True)
+    from autoragdoll.pipeline.render import DEBUG_PREFIX
+
     for name, blob in result.artifacts.items():
-        write_atomic(out / name, blob)
-    if args.debug_images:
+        if name.startswith(DEBUG_PREFIX):  # the stage pictures go to OUTDIR/debug/<stage>.png
+            (out / "debug").mkdir(exist_ok=True)
+            write_atomic(out / "debug" / name.removeprefix(DEBUG_PREFIX), blob)
+        else:
+            write_atomic(out / name, blob)
+    if opts.debug_images:  # and as SVG beside them
         from autoragdoll.pipeline import render
 
-        render.render_all(result, out / "debug", png=True)
+        render.render_all(result, out / "debug", png=False)
     t = result.timings["total"]
     print(f"rigged {path.name}: {len(result.skeleton.names)} joints, "
           f"{len(result.ragdoll.bodies) if result.ragdoll else 0} bodies, {t:.2f} s -> {out}")
