@@ -81,6 +81,10 @@ class PipelineOptions(BaseModel):
     )
     max_influences: int = Field(4, ge=1, le=4, description="Skin influences per vertex.")
     test_animation: bool = Field(True, description="Add a short limb-wave animation to the GLB.")
+    physics_preview: bool = Field(
+        True, description="Simulate the ragdoll falling onto a floor (MuJoCo, 3 s at 30 fps) "
+        "and return it as the animation of preview.glb.",
+    )
     debug_images: bool = Field(
         False, description="Also return the stage pictures as PNG artifacts debug_<picture>.png "
         "(silhouette, triangulation, chordal_axis, skeleton, decomposition, joint_segments, bodies).",

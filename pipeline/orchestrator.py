@@ -9,6 +9,7 @@ from autoragdoll.pipeline import (
     chordal_axis,
     decomposition,
     mesh_io,
+    preview,
     projection,
     ragdoll,
     refinement,
@@ -36,10 +37,11 @@ STAGES: dict[str, str] = {
     "skeleton": "Animation skeleton creation",
     "skinning": "(not in Table 1)",
     "ragdoll": "Ragdoll creation",
+    "physics_preview": "(not in Table 1)",
     "export": "(not in Table 1)",
     "debug_images": "(not in Table 1)",
 }
-OPTIONAL_STAGES = ("debug_images",)
+OPTIONAL_STAGES = ("physics_preview", "debug_images")
 
 
 
@@ -117,6 +119,10 @@ def run_pipeline(
         skin = skinning.run(mesh, skel, options=opts, surface=surface, progress=report)
     with timer.stage("ragdoll"):
         doll = ragdoll.run(mesh, skel, options=opts)
+    motion = None
+    if opts.physics_preview and doll.bodies:
+        with timer.stage("physics_preview"):
+            motion = preview.run(mesh, skel, doll)
     with timer.stage("export"):
         artifacts = {
             "skeleton.json": documents.skeleton_json(skel),
@@ -124,7 +130,11 @@ def run_pipeline(
             "ragdoll.xml": mjcf.to_mjcf(doll, skel),
             "rigged.glb": gltf.export_glb(mesh, skel, skin, doll, options=opts),
         }
+        if motion is not None:
+            artifacts["preview.glb"] = gltf.export_preview_glb(mesh, skel, skin, motion)
     diagnostics = _diagnostics(mesh, proj, tri, axis, curve, skel, doll)
+    if motion is not None:
+        diagnostics["physics_preview"] = motion.diagnostics
     if opts.debug_images:
         with timer.stage("debug_images"):
             artifacts.update(render.debug_pngs(PipelineResult(
@@ -140,6 +150,7 @@ def run_pipeline(
         mesh=mesh, projection=proj, silhouette=sil, triangulation=tri, axis=axis,
         curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
         artifacts=artifacts, timings=timings, diagnostics=diagnostics,
+        physics_preview=motion,
     )
 
 

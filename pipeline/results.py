@@ -354,6 +354,23 @@ class Ragdoll:
 
 
 @dataclass(frozen=True, slots=True)
+class PhysicsPreview:
+    """The ragdoll's drop simulated in MuJoCo, sampled at a fixed frame rate.
+
+    times : (f,) seconds from 0
+    rotations : (f, j, 4) each skin joint's world rotation from its bind pose, xyzw, in the
+        mesh's world frame; consecutive keys of a joint in one hemisphere
+    positions : (f, j, 3) each skin joint's world position
+    diagnostics : simulated seconds, steps, time step, finite state, end speed, warnings
+    """
+
+    times: F64
+    rotations: F64
+    positions: F64
+    diagnostics: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
 class PipelineResult:
     """Everything one run made. ``artifacts`` maps file names to their exact bytes."""
 
@@ -370,3 +387,4 @@ class PipelineResult:
     artifacts: dict[str, bytes]
     timings: dict[str, Any]
     diagnostics: dict[str, Any]
+    physics_preview: PhysicsPreview | None = None

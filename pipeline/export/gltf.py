@@ -49,6 +49,7 @@ from autoragdoll.pipeline.results import (
     Constraint,
     LoopConstraint,
     Mesh,
+    PhysicsPreview,
     Ragdoll,
     Skeleton,
     SkinWeights,
@@ -476,10 +477,65 @@ def _collision_filters(doll: Ragdoll) -> list[dict[str, Any]]:
     return out
 
 
+def export_preview_glb(mesh: Mesh, skel: Skeleton, skin: SkinWeights,
+                       preview: PhysicsPreview) -> bytes:
+    """preview.glb: the skinned mesh and joints of rigged.glb with the physics preview as
+    the animation ``ragdoll_drop`` (a rotation and a translation channel per joint), and
+    no physics extensions, so any glTF viewer plays the recorded fall as it is."""
+    rot = up_rotation(np.asarray(mesh.up, np.float64))
+    doc = _Document()
+    positions = np.asarray(skel.positions, np.float64) @ rot.T
+    joint_nodes = _add_skeleton(doc, skel, positions)
+    _add_mesh(doc, mesh, skin, rot, joint_nodes, positions)
+    _add_preview_animation(doc, skel, preview, rot, joint_nodes)
+    return doc.to_glb()
+
+
+def preview_local_poses(skel: Skeleton, preview: PhysicsPreview, rot: F64
+                        ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """(f, j, 3) translations and (f, j, 4) xyzw rotations of every joint node relative to
+    its parent node, in the glTF frame (``rot`` takes the mesh's up onto +Y)."""
+    world = Rotation.from_quat(np.asarray(preview.rotations, np.float64).reshape(-1, 4))
+    turn = Rotation.from_matrix(rot)
+    world = (turn * world * turn.inv())
+    frames, joints = preview.rotations.shape[:2]
+    world_m = world.as_matrix().reshape(frames, joints, 3, 3)
+    pos = np.asarray(preview.positions, np.float64) @ rot.T
+    parents = np.asarray(skel.parents, np.int64)
+    has = parents >= 0
+    p = np.where(has, parents, 0)
+    parent_m = np.where(has[None, :, None, None], world_m[:, p], np.eye(3))
+    parent_p = np.where(has[None, :, None], pos[:, p], 0.0)
+    local_m = np.einsum("fjki,fjkl->fjil", parent_m, world_m)  # parent^T @ child
+    local_t = np.einsum("fjki,fjk->fji", parent_m, pos - parent_p)
+    q = Rotation.from_matrix(local_m.reshape(-1, 3, 3)).as_quat().reshape(frames, joints, 4)
+    for f in range(1, frames):  # keys of one joint in one hemisphere
+        q[f, np.einsum("ji,ji->j", q[f], q[f - 1]) < 0.0] *= -1.0
+    q32 = q.astype(np.float32)
+    q32 /= np.linalg.norm(q32, axis=2, keepdims=True)
+    return local_t.astype(np.float32), q32
+
+
+def _add_preview_animation(doc: _Document, skel: Skeleton, preview: PhysicsPreview, rot: F64,
+                           joint_nodes: list[int]) -> None:
+    translations, rotations = preview_local_poses(skel, preview, rot)
+    t_acc = doc.accessor(np.asarray(preview.times, np.float32), kind=g.SCALAR, bounds=True)
+    anim = g.Animation(name="ragdoll_drop", samplers=[], channels=[])
+    for j, node in enumerate(joint_nodes):
+        for path, values, kind in ((g.TRANSLATION, translations[:, j], g.VEC3),
+                                   (g.ROTATION, rotations[:, j], g.VEC4)):
+            out = doc.accessor(np.ascontiguousarray(values), kind=kind)
+            anim.samplers.append(g.AnimationSampler(input=t_acc, output=out, interpolation="LINEAR"))
+            anim.channels.append(g.AnimationChannel(
+                sampler=len(anim.samplers) - 1, target=g.AnimationChannelTarget(node=node, path=path)))
+    doc.gltf.animations.append(anim)
+
+
 def read_json(data: bytes) -> dict[str, Any]:
     """The JSON chunk of a GLB, parsed (for tests and diagnostics)."""
     return glb.read_json(data)
 
 
-__all__ = ["export_glb", "up_rotation", "inverse_bind_matrices", "float32_weights",
+__all__ = ["export_glb", "export_preview_glb", "preview_local_poses", "up_rotation",
+           "inverse_bind_matrices", "float32_weights",
            "limb_joints", "wave_axis", "collider_shape", "constraint_frame", "read_json"]

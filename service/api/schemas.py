@@ -14,6 +14,7 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 
 ARTIFACT_MEDIA_TYPES: dict[str, str] = {
     "rigged.glb": "model/gltf-binary",
+    "preview.glb": "model/gltf-binary",
     "ragdoll.json": "application/json",
     "ragdoll.xml": "application/xml",
     "skeleton.json": "application/json",

@@ -98,3 +98,17 @@ def test_blender_imports_rigged_glb(name: str, tmp_path: Path) -> None:
     bones = {re.match(r'pose\.bones\["(.+)"\]', f[0]).group(1) for f in action["fcurves"]}  # type: ignore[union-attr]
     assert bones and bones <= set(result.skeleton.names)
     assert action["range"][1] - action["range"][0] == pytest.approx(2.0 * doc["fps"], abs=1.0)
+
+
+def test_blender_imports_preview_glb(tmp_path: Path) -> None:
+    result = _result("humanoid")
+    doc = _import(result.artifacts["preview.glb"], tmp_path, "preview")
+    _check_rig(doc, result)
+    (action,) = doc["actions"]
+    assert action["name"].startswith("ragdoll_drop")
+    curves = {(re.match(r'pose\.bones\["(.+)"\]\.(\w+)', f[0]).groups(), f[1])  # type: ignore[union-attr]
+              for f in action["fcurves"]}
+    for joint in result.skeleton.names:
+        for prop, size in (("location", 3), ("rotation_quaternion", 4)):
+            assert all(((joint, prop), k) in curves for k in range(size)), (joint, prop)
+    assert action["range"][1] - action["range"][0] == pytest.approx(3.0 * doc["fps"], abs=1.0)

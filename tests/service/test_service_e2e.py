@@ -17,7 +17,7 @@ from service_stack import FINAL, Deployment, direct_artifacts, sample_bytes, sub
 
 from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, problem_type
 
-ARTIFACTS = {"rigged.glb", "ragdoll.json", "ragdoll.xml", "skeleton.json", "timings.json",
+ARTIFACTS = {"rigged.glb", "preview.glb", "ragdoll.json", "ragdoll.xml", "skeleton.json", "timings.json",
              "diagnostics.json"}
 MEDIA = {"rigged.glb": "model/gltf-binary", "ragdoll.xml": "application/xml"}
 NONDETERMINISTIC = {"timings.json"}  # wall-clock seconds differ run to run

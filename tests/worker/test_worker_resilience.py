@@ -26,7 +26,7 @@ from autoragdoll.service.jobstore import JobRecord, new_job_id
 from autoragdoll.service.problems import problem_type
 from autoragdoll.service.queue import JobQueue
 
-ARTIFACTS = ["diagnostics.json", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
+ARTIFACTS = ["diagnostics.json", "preview.glb", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
              "timings.json"]
 MESH = sample_bytes("humanoid", segments=8)
 STAGE_DELAY_S = 0.4

@@ -1,0 +1,102 @@
+"""Physics preview stage: the ragdoll (its own MJCF, ``ragdoll.xml``) dropped onto the floor
+in MuJoCo, sampled as every skin joint's world pose.
+
+The drop is the one the physics tests run: the root raised by half the model's height,
+then about 3 s of simulation, sampled at 30 frames per second. Each MJCF body frame is
+world-aligned at bind pose (origin at its pivot, the root's at its centre of mass), so a
+body's motion is its frame's pose now times the inverse of its bind pose; a skin joint
+moves with its own body, or with its nearest ancestor's when it has none (as in
+rigged.glb), and a joint with neither stays at bind pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from autoragdoll.pipeline.export import mjcf
+from autoragdoll.pipeline.results import F64, Mesh, PhysicsPreview, Ragdoll, Skeleton
+
+PREVIEW_SECONDS = 3.0
+PREVIEW_FPS = 30
+DROP_HEIGHT_SHARE = 0.5  # the root starts this share of the model's height above bind pose
+
+
+def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
+    """For each skin joint, the body it moves with (own body, else nearest ancestor's; -1: none)."""
+    parents = np.asarray(skel.parents, np.int64)
+    own = {int(b.joint): i for i, b in enumerate(doll.bodies)}
+    out: list[int] = []
+    for j in range(len(parents)):
+        k = j
+        while k >= 0 and k not in own:
+            k = int(parents[k])
+        out.append(own[k] if k >= 0 else -1)
+    return out
+
+
+def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_SECONDS,
+        fps: int = PREVIEW_FPS) -> PhysicsPreview:
+    """Simulate the drop and sample every joint's world rotation and position."""
+    import mujoco  # the worker's one physics dependency; only this stage needs it
+
+    model = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(doll, skel).decode())
+    data = mujoco.MjData(model)
+    up = np.asarray(doll.up, np.float64)
+    up = up / np.linalg.norm(up)
+    heights = np.asarray(mesh.vertices, np.float64) @ up
+    data.qpos[:3] += up * DROP_HEIGHT_SHARE * float(np.ptp(heights) if len(heights) else 0.0)
+    mujoco.mj_forward(model, data)
+    ids = [model.body(b.name).id for b in doll.bodies]
+    bind_origin = np.array([mjcf.body_origin(doll, i) for i in range(len(doll.bodies))])
+    frames = int(round(seconds * fps)) + 1
+    times = np.arange(frames, dtype=np.float64) / fps
+    rots = np.zeros((frames, len(ids), 3, 3))
+    origins = np.zeros((frames, len(ids), 3))
+    steps = 0
+    for f, t in enumerate(times):
+        while data.time < t - 0.5 * model.opt.timestep:
+            mujoco.mj_step(model, data)
+            steps += 1
+        rots[f] = data.xmat[ids].reshape(-1, 3, 3)
+        origins[f] = data.xpos[ids]
+    finite = bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
+    positions, quats = _joint_poses(doll, skel, rots, origins, bind_origin)
+    return PhysicsPreview(
+        times=times, rotations=quats, positions=positions,
+        diagnostics={"seconds": float(times[-1]), "fps": fps, "steps": steps,
+                     "timestep": float(model.opt.timestep), "finite": finite,
+                     "end_speed": float(np.abs(data.qvel).max()) if data.qvel.size else 0.0,
+                     "warnings": int(sum(int(w.number) for w in data.warning))},
+    )
+
+
+def _joint_poses(doll: Ragdoll, skel: Skeleton, rots: F64, origins: F64, bind_origin: F64
+                 ) -> tuple[F64, F64]:
+    """(f, j, 3) joint world positions and (f, j, 4) xyzw world rotations (bind = identity)."""
+    drive = np.asarray(driving_bodies(doll, skel), np.int64)
+    bind = np.asarray(skel.positions, np.float64)
+    frames, joints = rots.shape[0], len(drive)
+    positions = np.broadcast_to(bind, (frames, joints, 3)).copy()
+    quats = np.zeros((frames, joints, 4))
+    quats[..., 3] = 1.0
+    moving = np.flatnonzero(drive >= 0)
+    if len(moving):
+        b = drive[moving]
+        r = rots[:, b]  # (f, m, 3, 3)
+        offset = bind[moving] - bind_origin[b]  # joint relative to its body's bind origin
+        positions[:, moving] = origins[:, b] + np.einsum("fmij,mj->fmi", r, offset)
+        flat = Rotation.from_matrix(r.reshape(-1, 3, 3)).as_quat()
+        quats[:, moving] = flat.reshape(frames, len(moving), 4)
+    return positions, _continuous(quats)
+
+
+def _continuous(quats: F64) -> F64:
+    """Flip signs so consecutive keys of each joint lie in one hemisphere (w >= 0 at the start)."""
+    q = quats.copy()
+    q[0] *= np.where(q[0, :, 3:4] < 0.0, -1.0, 1.0)
+    for f in range(1, len(q)):
+        flip = np.einsum("ji,ji->j", q[f], q[f - 1]) < 0.0
+        q[f, flip] *= -1.0
+    return q
+
