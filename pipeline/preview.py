@@ -11,6 +11,7 @@ rigged.glb), and a joint with neither stays at bind pose.
 
 from __future__ import annotations
 
+import mujoco  # imported with the module, never mid-job (a time limit could cut an import short)
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -38,8 +39,6 @@ def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
 def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_SECONDS,
         fps: int = PREVIEW_FPS) -> PhysicsPreview:
     """Simulate the drop and sample every joint's world rotation and position."""
-    import mujoco  # the worker's one physics dependency; only this stage needs it
-
     model = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(doll, skel).decode())
     data = mujoco.MjData(model)
     up = np.asarray(doll.up, np.float64)

@@ -30,8 +30,8 @@ def test_bulk_submit_downloads_reruns_and_reports_failures(deployment: Deploymen
     assert "junk.obj" in table and "3 file(s), 2 ok, 1 failed" in table
     for stem in ("man", "dog"):
         names = sorted(p.name for p in (out / stem).iterdir())
-        assert names == ["diagnostics.json", "ragdoll.json", "ragdoll.xml", "rigged.glb",
-                         "skeleton.json", "timings.json"]
+        assert names == ["diagnostics.json", "preview.glb", "ragdoll.json", "ragdoll.xml",
+                         "rigged.glb", "skeleton.json", "timings.json"]
     assert not (out / "junk").exists()
     manifest = json.loads((out / MANIFEST_NAME).read_text())
     assert {Path(k).name: v["status"] for k, v in manifest.items()} == {

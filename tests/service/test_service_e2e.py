@@ -19,7 +19,8 @@ from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, problem_type
 
 ARTIFACTS = {"rigged.glb", "preview.glb", "ragdoll.json", "ragdoll.xml", "skeleton.json", "timings.json",
              "diagnostics.json"}
-MEDIA = {"rigged.glb": "model/gltf-binary", "ragdoll.xml": "application/xml"}
+MEDIA = {"rigged.glb": "model/gltf-binary", "preview.glb": "model/gltf-binary",
+         "ragdoll.xml": "application/xml"}
 NONDETERMINISTIC = {"timings.json"}  # wall-clock seconds differ run to run
 
 

@@ -70,7 +70,8 @@ def test_time_limit_fails_the_job_once_and_the_worker_keeps_serving(
     assert SOFT_LIMIT_S - CLAIM_SLACK_S <= ran < HARD_LIMIT_S, ran
     if hard_limit_s == HARD_LIMIT_S:  # room to spare: the runner itself records the failure
         assert "time-limit" in task_outcomes(stack)
-    after = submit(stack.http, SMALL_MESH).json()["id"]
+    # (no physics preview: the small job must fit in the 1 s soft limit on a busy machine)
+    after = submit(stack.http, SMALL_MESH, options={"physics_preview": False}).json()["id"]
     done = wait_status(stack.http, after, FINAL, timeout=60)
     assert done["status"] == "succeeded" and done["attempts"] == 1, done
     time.sleep(NO_REDELIVERY_WAIT_S)
