@@ -34,8 +34,8 @@ from autoragdoll.service.problems import problem_type
 MESH = sample_bytes("humanoid", segments=8)
 JOBS = 4
 PUBLISH_DELAY_S = 1.0
-ARTIFACTS = ["diagnostics.json", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
-             "timings.json"]
+ARTIFACTS = ["diagnostics.json", "preview.glb", "ragdoll.json", "ragdoll.xml", "rigged.glb",
+             "skeleton.json", "timings.json"]
 
 
 def record(stack: Any, job_id: str) -> JobRecord:
