@@ -233,8 +233,15 @@ async function deleteJob(id) {
   else alert((await problemOf(resp)).detail);
 }
 
+function needKey() {
+  setLive('key');
+  $('#api-key').classList.add('wanted');
+  $('#api-key').focus();
+}
+
 async function refreshList() {
   const resp = await api('/v1/jobs?limit=100');
+  if (resp.status === 401) { needKey(); return false; }
   if (!resp.ok) return false;
   const page = await resp.json();
   const ids = new Set(page.items.map((j) => j.id));
@@ -250,7 +257,8 @@ function setLive(mode) {
   state.live = mode;
   const badge = $('#live');
   badge.className = `live ${mode}`;
-  badge.textContent = { sse: 'live (events)', poll: 'polling', connecting: 'connecting…' }[mode];
+  badge.textContent = { sse: 'live (events)', poll: 'polling', connecting: 'connecting…',
+    key: 'this server needs an API key' }[mode];
 }
 
 /** Read a text/event-stream with fetch (so the API key header goes along). */
@@ -293,7 +301,7 @@ async function watchJobs() {
         continue; // the server ended the stream: reconnect at once
       } catch { /* fall back to polling for a while */ }
     }
-    setLive('poll');
+    if (state.live !== 'key') setLive('poll');
     const until = Date.now() + (forcePoll ? Infinity : SSE_RETRY_MS);
     while (Date.now() < until) {
       await new Promise((r) => setTimeout(r, POLL_MS));
@@ -388,6 +396,8 @@ async function start() {
     state.schema = await resp.json();
     buildOptionsForm(state.schema);
     showChangedOptions();
+  } else if (resp.status === 401) {
+    needKey();
   }
   watchJobs();
   document.body.dataset.ready = '1';

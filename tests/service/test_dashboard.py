@@ -285,3 +285,37 @@ def test_chromium_present_where_ci_runs() -> None:
     if not os.environ.get("CI"):
         pytest.skip("only checked in CI")
     assert CHROMIUM.is_file() and shutil.which("blender")
+
+
+def test_api_key_flow(browser: Any, tmp_path: Path) -> None:
+    """With keys, the page asks for one, and with it lists, streams and uploads as that tenant."""
+    from autoragdoll.service.settings import Settings
+    from autoragdoll.service.tenants import new_key, open_access_store
+
+    data = tmp_path / "data"
+    kwargs = settings_kwargs(data, None, events_poll_s=0.1)
+    plaintext, record = new_key("studio")
+    open_access_store(Settings(**kwargs)).add_key(record)
+    srv = ApiServer(kwargs, tmp_path / "serve.log")
+    srv.command = [sys.executable, "-m", "autoragdoll.service.serve", "serve", "--port", str(srv.port),
+                   "--data-dir", str(data), "--no-worker"]
+    srv.start()
+    tab = Page(browser, srv.url)
+    try:
+        page = tab.page
+        page.goto(srv.url + "/")
+        page.wait_for_selector("#live.key")
+        tab.shot("10_api_key_wanted")
+        page.fill("#api-key", plaintext)
+        page.press("#api-key", "Enter")  # change -> stored, page reloads
+        page.wait_for_selector("#live.sse", timeout=20_000)
+        page.set_input_files("#files", str(_sample_file(tmp_path)))
+        page.locator("#jobs tr.job", has_text="humanoid.glb").wait_for(timeout=30_000)
+        with httpx.Client(base_url=srv.url) as http:
+            jobs = http.get("/v1/jobs", headers={"Authorization": f"Bearer {plaintext}"}).json()
+            assert http.get("/v1/jobs").status_code == 401
+        assert [j["filename"] for j in jobs["items"]] == ["humanoid.glb"]
+        assert not tab.outside, tab.outside
+    finally:
+        tab.close()
+        srv.stop()

@@ -146,3 +146,27 @@ def test_jobs_stream_ends_after_max_s(client: TestClient) -> None:
         events = parse_events(r.iter_lines())
     assert events == [] and 0.4 < time.monotonic() - start < 5.0
     assert client.get("/v1/events?limit=0").status_code == 422
+
+
+def test_jobs_stream_is_scoped_to_the_callers_tenant(tmp_path: Path) -> None:
+    from autoragdoll.service.tenants import new_key, open_access_store
+
+    settings = Settings(**settings_kwargs(tmp_path / "data", None, events_poll_s=0.02))
+    keys = {}
+    for name, tenant, admin in (("a", "a", False), ("b", "b", False), ("admin", "ops", True)):
+        plaintext, record = new_key(tenant, admin=admin)
+        open_access_store(settings).add_key(record)
+        keys[name] = {"Authorization": f"Bearer {plaintext}"}
+    with TestClient(create_app(settings)) as c:
+        ids = {name: c.post("/v1/jobs", files={"file": ("f.obj", OBJ)}, headers=keys[name]).json()["id"]
+               for name in ("a", "b")}
+
+        def seen(who: str) -> set[str]:
+            with c.stream("GET", "/v1/events?max_s=0.5", headers=keys[who]) as r:
+                assert r.status_code == 200
+                return {d["id"] for _, d in parse_events(r.iter_lines())}
+
+        assert seen("a") == {ids["a"]} and seen("b") == {ids["b"]}
+        assert seen("admin") == set(ids.values())
+        assert c.get("/v1/events").status_code == 401  # keys exist: no open mode
+        assert c.get(f"/v1/jobs/{ids['a']}/events", headers=keys["b"]).status_code == 404

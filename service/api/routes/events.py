@@ -1,5 +1,6 @@
 """Server-Sent Events: one job's changes (``/v1/jobs/{id}/events``) and the changes of the
-newest jobs (``/v1/events``), so a dashboard needs no polling. Polling stays valid.
+caller's newest jobs (``/v1/events``; an admin key sees every tenant's), so a dashboard
+needs no polling. Polling stays valid.
 
 The job store has no change feed, so each stream reads the store every
 ``events_poll_s`` seconds and sends a job only when its public JSON changed. Every stream
@@ -15,14 +16,15 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
-from autoragdoll.service.api.deps import JobDep, SettingsDep, StoreDep
+from autoragdoll.service.api.auth import Principal
+from autoragdoll.service.api.deps import JobDep, PrincipalDep, SettingsDep, StoreDep
 from autoragdoll.service.api.errors import problem_responses
 from autoragdoll.service.api.schemas import job_public
 from autoragdoll.service.jobstore import FINAL, JobRecord, JobStore
@@ -95,14 +97,16 @@ async def _job_stream(request: Request, store: JobStore, settings: Settings, job
 
 
 async def _jobs_stream(request: Request, store: JobStore, settings: Settings, limit: int,
-                       max_s: float | None, visible: Callable[[JobRecord], bool]
-                       ) -> AsyncIterator[bytes]:
+                       max_s: float | None, principal: Principal) -> AsyncIterator[bytes]:
     yield f"retry: {RECONNECT_MS}\n\n".encode()
     seen: dict[str, str] = {}
+    tenant = None if principal.admin else principal.tenant
     async for keepalive in _ticks(request, settings, max_s):
-        page = await run_in_threadpool(store.list, status=None, cursor=None, limit=limit)
+        page = await run_in_threadpool(store.list, status=None, cursor=None, limit=limit,
+                                       tenant=tenant)
         now = time.time()
-        jobs = {j.id: j for j in page if visible(j) and (j.expires_at is None or j.expires_at >= now)}
+        jobs = {j.id: j for j in page
+                if principal.sees(j) and (j.expires_at is None or j.expires_at >= now)}
         sent = False
         for job in sorted(jobs.values(), key=lambda j: j.id):
             body = _job_json(job)
@@ -139,9 +143,9 @@ async def job_events(job: JobDep, request: Request, store: StoreDep, settings: S
             **problem_responses(422)},
             summary="Server-Sent Events of the newest jobs: each job when it appears or changes, "
                     "and its deletion")
-async def jobs_events(request: Request, store: StoreDep, settings: SettingsDep,
+async def jobs_events(request: Request, store: StoreDep, settings: SettingsDep, principal: PrincipalDep,
                       limit: Annotated[int, Query(ge=1, le=MAX_WATCHED, description=
                                                   "How many of the newest jobs to watch.")] = 50,
                       max_s: MaxSeconds = None) -> StreamingResponse:
-    return StreamingResponse(_jobs_stream(request, store, settings, limit, max_s, lambda _: True),
+    return StreamingResponse(_jobs_stream(request, store, settings, limit, max_s, principal),
                              media_type=EVENT_STREAM, headers=STREAM_HEADERS)
