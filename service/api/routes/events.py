@@ -36,9 +36,20 @@ RECONNECT_MS = 1000
 KEEPALIVE_S = 15.0
 STREAM_HEADERS = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
 MAX_WATCHED = 1000
-_STREAM_DOC = {200: {"description": "An event stream (text/event-stream): `job` events carry a "
-                     "job as GET /v1/jobs/{id} returns it; `deleted` events carry {\"id\"}.",
-                     "content": {EVENT_STREAM: {"schema": {"type": "string"}}}}}
+# One event of the stream (schemathesis and OpenAPI 3.2 read the schema per event).
+EVENT_SCHEMA = {
+    "type": "object", "required": ["event", "data"],
+    "properties": {
+        "event": {"type": "string", "enum": ["job", "deleted"]},
+        "data": {"type": "string", "contentMediaType": "application/json",
+                 "description": "`job`: the job as GET /v1/jobs/{id} returns it; "
+                                "`deleted`: {\"id\": ...}."},
+        "id": {"type": "string"},
+    },
+}
+_STREAM_DOC = {200: {"description": "An event stream (text/event-stream) of `job` and `deleted` "
+                     "events; comment lines keep the connection alive.",
+                     "content": {EVENT_STREAM: {"schema": EVENT_SCHEMA}}}}
 
 
 def sse(event: str, data: str, event_id: str | None = None) -> bytes:
@@ -131,7 +142,7 @@ MaxSeconds = Annotated[float | None, Query(gt=0, description="End the stream aft
 
 
 @router.get("/v1/jobs/{job_id}/events", response_class=StreamingResponse,
-            responses={**_STREAM_DOC, **problem_responses(404)},
+            responses={**_STREAM_DOC, **problem_responses(404, 422)},
             summary="Server-Sent Events of one job: its state on every change, until it finishes")
 async def job_events(job: JobDep, request: Request, store: StoreDep, settings: SettingsDep,
                      max_s: MaxSeconds = None) -> StreamingResponse:
