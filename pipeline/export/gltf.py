@@ -27,6 +27,10 @@ the joint pins them together and limits rotation about X, Y, Z by the twist span
 two swing spans. Pairs in ``disabled_collisions`` get collision filters. Damping, which
 the draft has no field for, is stored in the motion node's ``extras``.
 
+The same ragdoll is also written as ``OMI_physics_body`` (motion ``dynamic``, collider),
+``OMI_physics_shape`` and ``OMI_physics_joint`` on the same nodes, for engines that read
+the OMI drafts instead of KHR (Godot 4); all five extensions are in ``extensionsUsed`` only.
+
 The output is deterministic: same input, same bytes.
 """
 
@@ -55,7 +59,10 @@ from autoragdoll.pipeline.results import (
     SkinWeights,
 )
 
-PHYSICS_EXTENSIONS: tuple[str, ...] = ("KHR_implicit_shapes", "KHR_physics_rigid_bodies")
+KHR_EXTENSIONS: tuple[str, ...] = ("KHR_implicit_shapes", "KHR_physics_rigid_bodies")
+# The same ragdoll for engines that read the OMI drafts (Godot 4).
+OMI_EXTENSIONS: tuple[str, ...] = ("OMI_physics_body", "OMI_physics_joint", "OMI_physics_shape")
+PHYSICS_EXTENSIONS: tuple[str, ...] = KHR_EXTENSIONS + OMI_EXTENSIONS
 GENERATOR = "autoragdoll"
 DEFAULT_BASE_COLOR = (0.8, 0.8, 0.8, 1.0)
 ALIGN = 4  # byte alignment of buffer views and GLB chunks
@@ -379,8 +386,9 @@ def _add_ragdoll(doc: _Document, doll: Ragdoll, rot: F64, joint_nodes: list[int]
         joint_pose = _Pose(np.eye(3), positions[body.joint])
         translation, rotation = joint_pose.local(pose.rot, pose.pos)
         motion_node = doc.gltf.nodes[joint_nodes[body.joint]]
-        motion_node.extensions = {"KHR_physics_rigid_bodies": {
-            "motion": _motion(body, translation, rotation)}}
+        motion = _motion(body, translation, rotation)
+        motion_node.extensions = {"KHR_physics_rigid_bodies": {"motion": motion},
+                                  "OMI_physics_body": {"motion": {"type": "dynamic", **motion}}}
         motion_node.extras = {"linearDamping": float(body.linear_damping),
                               "angularDamping": float(body.angular_damping)}
         node = doc.node(g.Node(name=f"body_{body.name}", translation=translation,
@@ -388,10 +396,12 @@ def _add_ragdoll(doc: _Document, doll: Ragdoll, rot: F64, joint_nodes: list[int]
         shape, turn = collider_shape(body)
         shapes.append(shape)
         collider: dict[str, Any] = {"geometry": {"shape": len(shapes) - 1}}
+        omi_collider: dict[str, Any] = {"shape": len(shapes) - 1}
         if filters:
-            collider["collisionFilter"] = i
-        doc.node(g.Node(name=f"collider_{body.name}", rotation=_quat_of_matrix(turn),
-                        extensions={"KHR_physics_rigid_bodies": {"collider": collider}}), node)
+            collider["collisionFilter"] = omi_collider["collisionFilter"] = i
+        doc.node(g.Node(name=f"collider_{body.name}", rotation=_quat_of_matrix(turn), extensions={
+            "KHR_physics_rigid_bodies": {"collider": collider},
+            "OMI_physics_body": {"collider": omi_collider}}), node)
         poses.append(pose)
         body_nodes.append(node)
     joints = [_add_joint(doc, doll, c, k, rot, poses, body_nodes)
@@ -404,8 +414,21 @@ def _add_ragdoll(doc: _Document, doll: Ragdoll, rot: F64, joint_nodes: list[int]
     if filters:
         physics["collisionFilters"] = filters
     doc.gltf.extensions = {"KHR_implicit_shapes": {"shapes": shapes},
-                           **({"KHR_physics_rigid_bodies": physics} if physics else {})}
+                           **({"KHR_physics_rigid_bodies": physics} if physics else {}),
+                           **_omi_document(shapes, joints, filters)}
     doc.gltf.extensionsUsed = list(PHYSICS_EXTENSIONS)
+
+
+def _omi_document(shapes: list[dict[str, Any]], joints: list[dict[str, Any]],
+                  filters: list[dict[str, Any]]) -> dict[str, Any]:
+    """Document-level OMI_physics_shape / _body / _joint: the KHR shapes, filters and joint
+    settings, whose JSON the OMI drafts share (capsule ``height`` is the mid-height in both)."""
+    out: dict[str, Any] = {"OMI_physics_shape": {"shapes": shapes}}
+    if filters:
+        out["OMI_physics_body"] = {"collisionFilters": filters}
+    if joints:
+        out["OMI_physics_joint"] = {"physicsJoints": joints}
+    return out
 
 
 def _motion(body: Body, centre: list[float], orientation: list[float]) -> dict[str, Any]:
@@ -455,9 +478,10 @@ def _link(doc: _Document, k: int, frame: F64, pivot: F64, bodies: tuple[int, int
     t2, q2 = poses[second].local(frame, pivot)
     t1, q1 = poses[first].local(frame, pivot)
     other = doc.node(g.Node(name=names[1], translation=t2, rotation=q2), body_nodes[second])
+    joint = {"connectedNode": other, "joint": k, "enableCollision": False}
     doc.node(g.Node(name=names[0], translation=t1, rotation=q1, extensions={
-        "KHR_physics_rigid_bodies": {"joint": {
-            "connectedNode": other, "joint": k, "enableCollision": False}}}), body_nodes[first])
+        "KHR_physics_rigid_bodies": {"joint": joint}, "OMI_physics_joint": dict(joint)}),
+        body_nodes[first])
 
 
 def _collision_filters(doll: Ragdoll) -> list[dict[str, Any]]:
