@@ -34,6 +34,10 @@ STAGE = "refinement"
 SPLIT_SHARE = 0.4  # share of a leaf branch's points seeing two intervals to split it
 GAP_SHARE = 0.15  # a gap must exceed this share of the first interval to count
 SECOND_NEIGHBOURS = 4  # the report's four nearest neighbours
+# Concave hull of a branch's second projection: shapely's ratio, the longest hull edge kept as a
+# share of the range between the shortest and longest edge of the points' triangulation
+# (0 most concave, 1 the convex hull).
+SECOND_HULL_RATIO = 0.3
 
 
 def raycast(mesh: Mesh, proj: Projection, axis: ChordalAxis,
@@ -195,7 +199,7 @@ def _node_positions(count: int, branches: list[F64], ends: list[tuple[int, int]]
 
 def _second_outline(pts: F64) -> F64:
     """Outline vertices of the branch's second projection (a concave hull)."""
-    hull = shapely.concave_hull(shapely.multipoints(pts), ratio=0.3)
+    hull = shapely.concave_hull(shapely.multipoints(pts), ratio=SECOND_HULL_RATIO)
     coords = shapely.get_coordinates(hull)
     return np.asarray(coords if len(coords) >= 3 else pts, np.float64)
 
