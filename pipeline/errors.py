@@ -1,7 +1,7 @@
 """Typed pipeline errors. Each carries a stable ``code`` and the ``stage`` that raised it.
 
-The service maps these once to RFC 9457 problem+json (``type`` derives from ``code``) and
-the worker copies them into the job's failure record.
+The service maps these once to RFC 9457 problem+json and HTTP statuses
+(``autoragdoll.service.problems``), and the worker copies them into the job's failure record.
 """
 
 from __future__ import annotations
@@ -12,22 +12,16 @@ class PipelineError(Exception):
 
     code: str = "pipeline-error"
     title: str = "Pipeline error"
-    status: int = 422  # HTTP status the service should use for this class
 
     def __init__(self, detail: str, *, stage: str = "unknown") -> None:
         super().__init__(detail)
         self.detail = detail
         self.stage = stage
 
-    def to_dict(self) -> dict[str, str]:
-        """JSON-ready record: code, title, detail, stage."""
-        return {"code": self.code, "title": self.title, "detail": self.detail, "stage": self.stage}
-
 
 class UnsupportedFormat(PipelineError):
     code = "unsupported-format"
     title = "Unsupported mesh format"
-    status = 415
 
 
 class UnreadableMesh(PipelineError):
@@ -59,7 +53,6 @@ class InvalidGeometry(PipelineError):
 class MeshTooLarge(PipelineError):
     code = "mesh-too-large"
     title = "Mesh exceeds the configured size limit"
-    status = 413
 
 
 class DegenerateMesh(PipelineError):
@@ -82,23 +75,7 @@ class Canceled(PipelineError):
 
     code = "canceled"
     title = "Job canceled"
-    status = 409
 
-
-ERROR_CLASSES: tuple[type[PipelineError], ...] = (
-    PipelineError,
-    UnsupportedFormat,
-    UnreadableMesh,
-    ExternalReference,
-    UnsupportedExtension,
-    EmptyMesh,
-    InvalidGeometry,
-    MeshTooLarge,
-    DegenerateMesh,
-    DegenerateSilhouette,
-    DegenerateSkeleton,
-    Canceled,
-)
 
 
 class RetargetFailed(PipelineError):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,6 +44,7 @@ STAGES: dict[str, str] = {
 }
 OPTIONAL_STAGES = ("physics_preview", "debug_images")
 
+log = logging.getLogger("autoragdoll.pipeline")
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,6 +144,8 @@ def run_pipeline(
                 curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
                 artifacts={}, timings={}, diagnostics=diagnostics)))
     timings = {"stages": dict(timer.stages), "total": timer.total}
+    log.info("pipeline done in %.3f s: %d joints, %d bodies", timer.total, len(skel.names),
+             len(doll.bodies), extra={"stage": "pipeline", "duration_s": round(timer.total, 6)})
     artifacts["timings.json"] = documents.dumps(
         {**timings, "report_table1": {k: STAGES[k] for k in timer.stages}}
     )

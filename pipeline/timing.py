@@ -1,7 +1,12 @@
-"""Stage timer used only by the orchestrator; stages never know they are timed."""
+"""Stage timer used only by the orchestrator; stages never know they are timed.
+
+Each finished stage is logged (logger ``autoragdoll.pipeline``, INFO) with ``stage`` and
+``duration_s`` fields; a stage that raised is logged with its error.
+"""
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -9,6 +14,7 @@ from contextlib import contextmanager
 # progress(stage, index, total, fraction=0.0): before each stage with fraction 0, and from
 # within long stages with the finished share of the stage; it may raise to stop the run.
 ProgressHook = Callable[..., None]
+log = logging.getLogger("autoragdoll.pipeline")
 
 
 class StageTimer:
@@ -45,8 +51,17 @@ class StageTimer:
         start = clock()
         try:
             yield report
-        finally:
-            self.stages[name] = self.stages.get(name, 0.0) + clock() - start
+        except BaseException as exc:
+            elapsed = clock() - start
+            self.stages[name] = self.stages.get(name, 0.0) + elapsed
+            log.info("stage %s stopped after %.3f s: %s", name, elapsed, type(exc).__name__,
+                     extra={"stage": name, "duration_s": round(elapsed, 6),
+                            "error": type(exc).__name__})
+            raise
+        elapsed = clock() - start
+        self.stages[name] = self.stages.get(name, 0.0) + elapsed
+        log.info("stage %s done in %.3f s", name, elapsed,
+                 extra={"stage": name, "duration_s": round(elapsed, 6)})
 
     @property
     def total(self) -> float:

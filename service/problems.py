@@ -15,6 +15,15 @@ from autoragdoll.pipeline.errors import PipelineError
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEM_TYPE_PREFIX = "urn:autoragdoll:problem:"
 
+# HTTP status of each pipeline error code (autoragdoll.pipeline.errors); any other is 422.
+PIPELINE_STATUS: dict[str, int] = {
+    "unsupported-format": 415,
+    "mesh-too-large": 413,
+    "canceled": 409,
+}
+PIPELINE_DEFAULT_STATUS = 422
+INTERNAL_DETAIL = "internal error; the server log has the details"
+
 # Failures that are not pipeline errors: code -> (title, HTTP status).
 SERVICE_ERRORS: dict[str, tuple[str, int]] = {
     "time-limit": ("Job exceeded its time limit", 422),
@@ -33,6 +42,7 @@ SERVICE_ERRORS: dict[str, tuple[str, int]] = {
     "method-not-allowed": ("Method not allowed", 405),
     "job-not-finished": ("Job has not finished", 409),
     "job-not-succeeded": ("Job has no artifacts", 409),
+    "job-failed": ("Job failed", 409),
     "not-ready": ("Service not ready", 503),
     "http-error": ("HTTP error", 400),
     "unauthorized": ("Missing or invalid API key", 401),
@@ -73,19 +83,27 @@ def problem(code: str, detail: str, *, status: int | None = None, title: str | N
 SERVICE_STAGE = "service"
 
 
-def error_record(exc: BaseException, *, stage: str | None = None) -> dict[str, Any]:
-    """Problem document of any exception: pipeline errors keep their code, title, status and
-    stage; anything else is an internal error naming the exception class. ``stage`` names
-    where the job was when a non-pipeline error (or a pipeline error with no stage) struck."""
+def pipeline_status(exc: PipelineError) -> int:
+    """The HTTP status of a pipeline error (see PIPELINE_STATUS)."""
+    return PIPELINE_STATUS.get(exc.code, PIPELINE_DEFAULT_STATUS)
+
+
+def error_record(exc: BaseException, *, stage: str | None = None,
+                 job_id: str | None = None) -> dict[str, Any]:
+    """Problem document of any exception: pipeline errors keep their code, title, stage and
+    message; anything else is an internal error with a generic detail (log the traceback
+    where this is called, with the job id: the detail names the job). ``stage`` names where
+    the job was when a non-pipeline error (or a pipeline error with no stage) struck."""
     if isinstance(exc, PipelineError):
         where = exc.stage if exc.stage != "unknown" else (stage or SERVICE_STAGE)
         return {
-            "type": problem_type(exc.code), "title": exc.title, "status": exc.status,
+            "type": problem_type(exc.code), "title": exc.title, "status": pipeline_status(exc),
             "detail": exc.detail, "code": exc.code, "stage": where,
         }
     if is_disk_full(exc):
         return service_error("insufficient-storage", f"{type(exc).__name__}: {exc}", stage=stage)
-    return service_error("internal-error", f"{type(exc).__name__}: {exc}", stage=stage)
+    named = f" (job {job_id})" if job_id else ""
+    return service_error("internal-error", INTERNAL_DETAIL + named, stage=stage)
 
 
 def is_disk_full(exc: BaseException) -> bool:

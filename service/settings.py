@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -138,6 +139,10 @@ class Settings(BaseSettings):
     )
     cancel_poll_s: float = Field(
         0.25, gt=0, le=5, description="How often a worker checks its running job for a cancel.",
+    )
+    log_level: str = Field("INFO", description="Log level of `serve`, the API and the worker.")
+    log_format: Literal["json", "text"] = Field(
+        "json", description="Log lines as JSON objects (job_id, stage, duration_s) or plain text."
     )
     test_stage_delay_s: float = Field(
         0.0, ge=0,

@@ -20,7 +20,7 @@ from typing import Any
 
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
-from autoragdoll.pipeline.errors import Canceled
+from autoragdoll.pipeline.errors import Canceled, PipelineError
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.service import audit
 from autoragdoll.service.jobstore import (
@@ -45,6 +45,7 @@ PROGRESS_WRITE_INTERVAL_S = 0.2
 LEASE_RENEWALS = 3  # renewals per lease period
 # Failure stages outside the pipeline: taking the job, reading its input.
 CLAIM_STAGE, LOAD_STAGE = "claim", "load-input"
+log = logging.getLogger("autoragdoll.worker")
 
 
 class Superseded(Exception):
@@ -161,7 +162,9 @@ def _execute(job: JobRecord, token: str, *, store: JobStore, storage: Storage,
         return "failed"
     except Exception as exc:  # every failure becomes the job's typed error record
         where = monitor.stage or LOAD_STAGE
-        _finish(store, job.id, token, settings, status=FAILED, error=error_record(exc, stage=where))
+        _log_failure(job.id, exc)
+        _finish(store, job.id, token, settings, status=FAILED,
+                error=error_record(exc, stage=where, job_id=job.id))
         return "failed"
     monitor.renew()
     try:
@@ -195,10 +198,23 @@ def fail_unfinished(job_id: str, exc: BaseException, *, store: JobStore,
         return "left-alone"
     timed_out = isinstance(exc, (TimeLimitExceeded, SoftTimeLimitExceeded))
     where = job.stage or LOAD_STAGE
+    if not timed_out:
+        _log_failure(job_id, exc)
     error = (time_limit_error(settings, stage=where) if timed_out
-             else error_record(exc, stage=where))
+             else error_record(exc, stage=where, job_id=job_id))
     done = _finish(store, job_id, job.token, settings, status=FAILED, error=error)
     return ("time-limit" if timed_out else "failed") if done else "left-alone"
+
+
+def _log_failure(job_id: str, exc: BaseException) -> None:
+    """Log a job's failure: a pipeline error by its code, anything else with its traceback
+    (the job record only says that the log has the details)."""
+    if isinstance(exc, PipelineError):
+        log.info("job %s failed: %s: %s", job_id, exc.code, exc.detail,
+                 extra={"job_id": job_id, "stage": exc.stage, "error": exc.code})
+    else:
+        log.error("job %s failed with an internal error", job_id, exc_info=exc,
+                  extra={"job_id": job_id, "error": "internal-error"})
 
 
 class ClaimMonitor:

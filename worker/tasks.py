@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import time
 from typing import Any
 
 from celery import Task
@@ -12,6 +13,7 @@ from celery.signals import worker_process_init
 
 from autoragdoll.service import webhooks
 from autoragdoll.service.jobstore import JobStore, open_store
+from autoragdoll.service.logs import job_context
 from autoragdoll.service.queue import TASK_DELIVER_WEBHOOK, TASK_RUN_JOB
 from autoragdoll.service.storage import Storage, StorageUnavailable, open_storage
 from autoragdoll.service.tenants import AccessStore, open_access_store
@@ -70,13 +72,15 @@ class JobTask(Task):
     def on_failure(self, exc: BaseException, task_id: str, args: Any, kwargs: Any,
                    einfo: Any) -> None:
         job_id = str(args[0]) if args else ""
-        try:
-            outcome = runner.fail_unfinished(job_id, exc, store=_store(), settings=settings)
-        except Exception:  # the store is unreachable too: the record keeps its last state
-            log.exception("could not record the failure of job %s", job_id)
-            return
-        log.warning("job %s: %s after %s", job_id, outcome, type(exc).__name__)
-        announce(job_id, outcome)
+        with job_context(job_id):
+            try:
+                outcome = runner.fail_unfinished(job_id, exc, store=_store(), settings=settings)
+            except Exception:  # the store is unreachable too: the record keeps its last state
+                log.exception("could not record the failure of job %s", job_id)
+                return
+            log.warning("job %s: %s after %s", job_id, outcome, type(exc).__name__,
+                        extra={"outcome": outcome})
+            announce(job_id, outcome)
 
 
 @app.task(name=TASK_RUN_JOB, base=JobTask, acks_late=True, reject_on_worker_lost=True,
@@ -84,14 +88,19 @@ class JobTask(Task):
 def run_job(self: Task, job_id: str) -> str:
     """Run one delivery of the job; the job store records everything. While the artifact
     store is unreachable the job goes back to queued and the task retries with backoff."""
-    try:
-        outcome = runner.run_job(job_id, store=_store(), storage=_storage(), settings=settings)
-    except StorageUnavailable as exc:
-        delay = min(STORAGE_RETRY_BASE_S * 2 ** self.request.retries, STORAGE_RETRY_MAX_S)
-        log.warning("job %s: artifact store unavailable (%s); retrying in %g s", job_id, exc, delay)
-        raise self.retry(exc=exc, countdown=delay) from exc
-    announce(job_id, outcome)
-    return outcome
+    with job_context(job_id):
+        start = time.perf_counter()
+        try:
+            outcome = runner.run_job(job_id, store=_store(), storage=_storage(), settings=settings)
+        except StorageUnavailable as exc:
+            delay = min(STORAGE_RETRY_BASE_S * 2 ** self.request.retries, STORAGE_RETRY_MAX_S)
+            log.warning("job %s: artifact store unavailable (%s); retrying in %g s", job_id, exc,
+                        delay)
+            raise self.retry(exc=exc, countdown=delay) from exc
+        log.info("job %s: %s", job_id, outcome, extra={
+            "outcome": outcome, "duration_s": round(time.perf_counter() - start, 6)})
+        announce(job_id, outcome)
+        return outcome
 
 
 @app.task(name=TASK_DELIVER_WEBHOOK, bind=True, acks_late=True, ignore_result=True,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -14,11 +15,19 @@ from starlette.routing import compile_path
 
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.service.api.schemas import Problem
-from autoragdoll.service.problems import PROBLEM_MEDIA_TYPE, error_record, is_disk_full, problem
+from autoragdoll.service.problems import (
+    INTERNAL_DETAIL,
+    PROBLEM_MEDIA_TYPE,
+    error_record,
+    is_disk_full,
+    problem,
+)
 from autoragdoll.service.storage import StorageUnavailable
 from autoragdoll.service.validation import InvalidUpload
 
 log = logging.getLogger(__name__)
+# Random bytes of the reference an internal error's answer and its log line share.
+REFERENCE_BYTES = 6
 _HTTP_CODES = {404: "not-found", 405: "method-not-allowed", 413: "content-too-large",
                503: "not-ready"}
 # OpenAPI description of the problem answers a route may give.
@@ -78,7 +87,7 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(InvalidUpload)
     async def _invalid(_: Request, exc: InvalidUpload) -> JSONResponse:
-        extra = {"errors": exc.errors} if exc.errors else {}
+        extra: dict[str, Any] = {"errors": exc.errors} if exc.errors else {}
         return problem_response(problem(exc.code, exc.detail, **extra))
 
     @app.exception_handler(StorageUnavailable)
@@ -102,10 +111,13 @@ def install(app: FastAPI) -> None:
         return problem_response(problem(code, str(exc.detail), status=exc.status_code), headers)
 
     @app.exception_handler(Exception)
-    async def _internal(_: Request, exc: Exception) -> JSONResponse:
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
         if is_disk_full(exc):
             log.error("disk full: %s", exc)
             return problem_response(problem("insufficient-storage", "the server's disk is full"),
                                     {"Retry-After": "5"})
-        log.exception("unhandled error", exc_info=exc)
-        return problem_response(problem("internal-error", f"{type(exc).__name__}"))
+        reference = secrets.token_hex(REFERENCE_BYTES)
+        log.error("unhandled error in %s %s (reference %s)", request.method, request.url.path,
+                  reference, exc_info=exc, extra={"reference": reference})
+        return problem_response(problem("internal-error", f"{INTERNAL_DETAIL} (reference {reference})",
+                                        reference=reference))

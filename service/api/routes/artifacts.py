@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request, Response
 from fastapi.responses import StreamingResponse
@@ -92,12 +92,14 @@ def get_artifact(name: Annotated[str, Path(description=NAME_DESCRIPTION)], job: 
                              media_type=ARTIFACT_MEDIA_TYPES[name])
 
 
-def _not_available(status: str, error: dict | None, retry_after_s: int) -> ProblemError:
-    """Why a job has no artifacts: not finished (409 + Retry-After), failed (its own error
-    problem), or canceled (409)."""
+def _not_available(status: str, error: dict[str, Any] | None, retry_after_s: int) -> ProblemError:
+    """Why a job has no artifacts, always 409: not finished (with Retry-After), failed (the
+    job's error record under ``error``), or canceled."""
     if status in UNFINISHED:
         return ProblemError(problem("job-not-finished", f"the job is {status}"),
                             {"Retry-After": str(retry_after_s)})
     if status == FAILED and error:
-        return ProblemError({k: error[k] for k in ("type", "title", "status", "detail", "stage")})
+        return ProblemError(problem(
+            "job-failed", f"the job failed at stage {error.get('stage', 'unknown')}: "
+            f"{error.get('detail', '')}", error=error))
     return ProblemError(problem("job-not-succeeded", f"the job is {status}"))

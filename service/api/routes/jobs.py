@@ -215,7 +215,7 @@ def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageD
         storage.delete(job.id)
         raise ProblemError(*over_cap(settings, exc)) from exc
     except Exception as exc:  # store down: no job exists, so neither may its input
-        log.exception("recording job %s failed", job.id)
+        log.exception("recording job %s failed", job.id, extra={"job_id": job.id})
         storage.delete(job.id)
         if is_disk_full(exc):
             raise _insufficient_storage(settings, "the job could not be recorded") from exc
@@ -225,14 +225,14 @@ def _accept(job: JobRecord, upload: BinaryIO, store: StoreDep, storage: StorageD
     try:
         queue.enqueue(job.id)
     except Exception as exc:  # broker down: the job must not stay queued forever
-        log.exception("enqueue of %s failed", job.id)
+        log.exception("enqueue of %s failed", job.id, extra={"job_id": job.id})
         if is_disk_full(exc) and _withdraw(job.id, store, storage):
             raise _insufficient_storage(settings, "the job could not be queued") from exc
         now = time.time()
         failed = store.update(job.id, expect={QUEUED}, changes={
             "status": FAILED, "finished_at": now, "expires_at": now + settings.retention_s,
-            "error": service_error("queue-unavailable", f"{type(exc).__name__}: {exc}",
-                                   stage="enqueue")})
+            "error": service_error("queue-unavailable", "the job queue was unreachable when "
+                                   "the job was submitted", stage="enqueue")})
         if failed is not None:
             audit.job_changed(failed, before=QUEUED, actor="api")
         raise ProblemError(problem("queue-unavailable", "the job queue is unreachable"),
