@@ -167,14 +167,6 @@ def load_path(path: str | Path, *, options: PipelineOptions | None = None) -> Me
     return load_mesh(p.read_bytes(), file_type=p.suffix, options=options or _default_options())
 
 
-def from_trimesh(
-    mesh: trimesh.Trimesh, *, options: PipelineOptions | None = None, source_format: str = ""
-) -> Mesh:
-    """Clean and label an in-memory trimesh exactly as an upload would be."""
-    return _build(_geometry_parts(mesh, np.eye(4)), fmt=source_format,
-                  options=options or _default_options())
-
-
 def _default_options() -> PipelineOptions:
     """Default options (``model_validate`` keeps mypy happy without the pydantic plugin)."""
     return PipelineOptions.model_validate({})
@@ -243,7 +235,7 @@ def _is_binary_stl(data: bytes) -> bool:
     if len(data) < _STL_HEADER_BYTES:
         return False
     (count,) = struct.unpack_from("<I", data, 80)
-    return len(data) == _STL_HEADER_BYTES + _STL_FACE_BYTES * count
+    return bool(len(data) == _STL_HEADER_BYTES + _STL_FACE_BYTES * count)
 
 
 # ---------------------------------------------------------------------------- parsing
@@ -644,7 +636,8 @@ def _nondegenerate(
     """(m,) faces with three distinct corners and non-negligible area."""
     distinct = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     diag2 = float(np.sum(np.ptp(verts, axis=0) ** 2))
-    return distinct & (np.linalg.norm(cross, axis=1) > 2.0 * DEGENERATE_AREA_REL * diag2)
+    big = np.linalg.norm(cross, axis=1) > 2.0 * DEGENERATE_AREA_REL * diag2
+    return np.asarray(distinct & big, np.bool_)
 
 
 def _drop_unreferenced(
@@ -671,7 +664,7 @@ def _vertex_normals(
     ok = length[:, 0] > 0.0
     out = face_unit[some_face]
     out[ok] = summed[ok] / length[ok]
-    return out
+    return np.asarray(out, np.float64)
 
 
 def _check_limits(n_verts: int, n_faces: int, options: PipelineOptions) -> None:

@@ -332,7 +332,7 @@ def _cone(d: F64, frame: F64, radius: float) -> F64:
     b = np.cross(d, a)
     t = 2.0 * np.pi * np.arange(REFINE_RING) / REFINE_RING
     ring = np.cos(radius) * d + np.sin(radius) * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
-    return ring / np.linalg.norm(ring, axis=1, keepdims=True)
+    return np.asarray(ring / np.linalg.norm(ring, axis=1, keepdims=True), np.float64)
 
 
 def _orient(d: F64, up: F64, pts: F64) -> F64:
@@ -343,10 +343,10 @@ def _orient(d: F64, up: F64, pts: F64) -> F64:
     """
     c = float(d @ up)
     if abs(c) > TOP_VIEW_COS:
-        return d * np.sign(c)
+        return np.asarray(d * np.sign(c), np.float64)
     s = _skewness(pts @ d)
     if abs(s) > SKEW_MIN:
-        return d * np.sign(s)
+        return np.asarray(d * np.sign(s), np.float64)
     k = int(np.argmax(np.abs(d)))
     return d * (1.0 if d[k] >= 0 else -1.0)
 
@@ -368,4 +368,4 @@ def _in_plane_major(d: F64, pts: F64) -> F64:
     xy = (pts - pts.mean(axis=0)) @ np.stack([a, b]).T
     _, vecs = np.linalg.eigh(xy.T @ xy)
     axis = vecs[0, 1] * a + vecs[1, 1] * b
-    return axis * _skew_sign(pts, _unit(axis))
+    return np.asarray(axis * _skew_sign(pts, _unit(axis)), np.float64)

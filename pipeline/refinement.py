@@ -160,7 +160,7 @@ def _dedupe(t: F64, eps: float = 1e-9) -> F64:
         return t
     scale = max(float(abs(t).max()), 1.0)
     keep = np.concatenate([[True], np.diff(t) > eps * scale])
-    return t[keep]
+    return np.asarray(t[keep], np.float64)
 
 
 def _fill_missing(depth: F64) -> F64:

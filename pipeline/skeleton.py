@@ -354,7 +354,7 @@ def _choose_root(joints: _Joints, roles: dict[int, str], options: PipelineOption
     comp = max(nx.connected_components(g), key=len)
     dist = dict(nx.all_pairs_dijkstra_path_length(g.subgraph(comp), weight="length"))
     ecc = {n: max(d.values()) for n, d in dist.items()}
-    return min(sorted(ecc), key=lambda n: (round(ecc[n], 9), n))
+    return int(min(sorted(ecc), key=lambda n: (round(ecc[n], 9), n)))
 
 
 def _tree_order(joints: _Joints, root: int) -> tuple[list[int], dict[int, int]]:

@@ -115,7 +115,7 @@ def _triangulate(polys: list[shapely.Polygon], sil: Silhouette, spacing: float) 
     origin, scale = points.min(axis=0), max(float(np.ptp(points, axis=0).max()), 1e-300)
 
     def normalised(xy: F64) -> F64:
-        return np.round((xy - origin) / scale, GRID_DIGITS)
+        return np.asarray(np.round((xy - origin) / scale, GRID_DIGITS), np.float64)
 
     tree = cKDTree(normalised(points))
     tris = []

@@ -1,4 +1,5 @@
-"""The ``autoragdoll`` command: sample, rig, and (from autoragdoll.service.serve) serve, worker and submit."""
+"""The ``autoragdoll`` command line: ``sample`` and ``rig`` here, ``serve``, ``worker`` and
+``submit`` from :mod:`autoragdoll.service.serve`."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
+from pydantic_core import PydanticUndefined
 
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.pipeline.options import PipelineOptions
@@ -30,23 +32,73 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PipelineError as exc:
         print(f"autoragdoll: error: {exc.code}: {exc.detail}", file=sys.stderr)
         return 2
-    except (OSError, ValueError, ValidationError) as exc:
+    except ValidationError as exc:
+        print(f"autoragdoll: error: {describe(exc)}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as exc:
         msg = " ".join(str(exc).split())
         print(f"autoragdoll: error: {msg}", file=sys.stderr)
         return 2
 
 
+DESCRIPTION = ("Rig any mesh automatically: a skeleton, skin weights and a physics ragdoll, "
+               "written as a rigged glTF, ragdoll.json and a MuJoCo model. Rig one file here "
+               "(rig), or run the REST service (serve) and send it many (submit).")
+# Metavars of option values by type (argparse would show OPT_<NAME>).
+METAVARS: dict[Any, str] = {int: "N", float: "X", str: "TEXT", Path: "PATH"}
+
+
+class DefaultsFormatter(argparse.HelpFormatter):
+    """Help text that ends with the option's default, when it has a meaningful one (and the
+    help does not already say what it is, e.g. taken from a secret in the environment)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("%(default)" in text or "default:" in text or not action.option_strings
+                or default in (None, False, argparse.SUPPRESS)):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def describe(exc: ValidationError) -> str:
+    """One line per ValidationError, without pydantic's documentation links."""
+    parts = []
+    for e in exc.errors(include_url=False):
+        loc = ".".join(str(x) for x in e.get("loc", ()))
+        parts.append(f"{loc}: {e['msg']}" if loc else str(e["msg"]))
+    return f"invalid options: {'; '.join(parts)}"
+
+
+def options_json(text: str) -> dict[str, Any]:
+    """The ``--options`` JSON object, validated as PipelineOptions (only the keys given)."""
+    opts = PipelineOptions.model_validate_json(text)
+    return opts.model_dump(mode="json", include=opts.model_fields_set)
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="autoragdoll", description=__doc__)
+    p = argparse.ArgumentParser(prog="autoragdoll", description=DESCRIPTION)
     sub = p.add_subparsers(title="commands")
-    s = sub.add_parser("sample", help="write a procedural sample figure (GLB, OBJ, STL, PLY, OFF)")
-    s.add_argument("name", choices=_sample_names())
-    s.add_argument("-o", "--output", required=True, type=Path)
-    s.add_argument("--segments", type=int, default=24, help="sphere resolution (vertex count)")
+    s = sub.add_parser(
+        "sample", help="write a procedural sample figure (GLB, OBJ, STL, PLY, OFF)",
+        description="Write a procedural sample figure; the output's extension picks the format.",
+        formatter_class=DefaultsFormatter)
+    s.add_argument("name", choices=_sample_names(), help="which figure")
+    s.add_argument("-o", "--output", required=True, type=Path, metavar="FILE",
+                   help="file to write (.glb, .obj, .stl, .ply or .off)")
+    s.add_argument("--segments", type=int, default=24, metavar="N",
+                   help="sphere resolution (vertex count)")
     s.set_defaults(func=_cmd_sample)
-    r = sub.add_parser("rig", help="rig a mesh: skeleton, skin, ragdoll and timings into OUTDIR")
-    r.add_argument("input", type=Path)
-    r.add_argument("-o", "--outdir", required=True, type=Path)
+    r = sub.add_parser(
+        "rig", help="rig a mesh: skeleton, skin, ragdoll and timings into OUTDIR",
+        description="Rig one mesh file and write rigged.glb, ragdoll.json, ragdoll.xml, "
+                    "skeleton.json, timings.json and diagnostics.json into OUTDIR.",
+        formatter_class=DefaultsFormatter)
+    r.add_argument("input", type=Path, help="mesh file (glb, gltf, obj, stl, ply or off)")
+    r.add_argument("-o", "--outdir", required=True, type=Path, metavar="OUTDIR",
+                   help="output directory (created if missing)")
+    r.add_argument("--debug-images", action="store_true",
+                   help="also render the stage pictures into OUTDIR/debug")
     add_option_flags(r)
     r.set_defaults(func=_cmd_rig)
     t = sub.add_parser("retarget", help="play a humanoid clip from CLIP.glb on the humanoid "
@@ -78,20 +130,22 @@ def add_option_flags(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("pipeline options (same model as the API's 'options')")
     for name, field in PipelineOptions.model_fields.items():
         flag = "--" + name.replace("_", "-")
-        kw: dict[str, Any] = {"dest": f"opt_{name}", "default": None, "help": field.description}
+        default = "unset" if field.default in (None, PydanticUndefined) else field.default
+        kw: dict[str, Any] = {"dest": f"opt_{name}", "default": None,
+                              "help": f"{field.description} (default: {default})"}
         ann = field.annotation
         args = typing.get_args(ann)
         if typing.get_origin(ann) is typing.Literal:
             kw["choices"] = list(args)
         elif ann is bool:
             kw["action"] = argparse.BooleanOptionalAction
-        elif isinstance(ann, types.UnionType) or typing.get_origin(ann) is typing.Union:
-            kw["type"] = next(a for a in args if a is not type(None))
         else:
-            kw["type"] = ann
+            if isinstance(ann, types.UnionType) or typing.get_origin(ann) is typing.Union:
+                ann = next(a for a in args if a is not type(None))
+            kw["type"], kw["metavar"] = ann, METAVARS.get(ann, "VALUE")
         g.add_argument(flag, **kw)
-    g.add_argument("--options", dest="options_json", default=None,
-                   help="options as JSON (flags override it)")
+    g.add_argument("--options", dest="options_json", default=None, metavar="JSON",
+                   help="options as a JSON object (the flags override it)")
 
 
 def options_from_args(args: argparse.Namespace) -> PipelineOptions:

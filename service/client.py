@@ -31,6 +31,7 @@ REQUEST_TIMEOUT_S = 120.0
 # Submissions refused for a full queue or a rate limit are retried this many times.
 MAX_BUSY_RETRIES = 100
 MAX_RETRY_AFTER_S = 60.0
+UNREACHABLE = "cannot connect to the server at"
 FINAL = ("succeeded", "failed", "canceled")
 BAR_WIDTH = 24
 
@@ -108,7 +109,8 @@ class BulkClient:
     def __init__(self, server: str, out: Path, *, wait: bool, options: dict[str, Any] | None,
                  poll_s: float = DEFAULT_POLL_S, api_key: str | None = None) -> None:
         headers: dict[str, str] = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-        self.http = httpx.Client(base_url=server.rstrip("/"), timeout=REQUEST_TIMEOUT_S,
+        self.server = server.rstrip("/")
+        self.http = httpx.Client(base_url=self.server, timeout=REQUEST_TIMEOUT_S,
                                  headers=headers)
         self.out, self.wait, self.options, self.poll_s = out, wait, options, poll_s
         self.manifest = Manifest(out)
@@ -120,6 +122,8 @@ class BulkClient:
         """Bring one file to its final state (or to submitted without --wait)."""
         try:
             return self._process(path, target)
+        except httpx.TransportError as exc:
+            return Outcome(path, "error", detail=f"{UNREACHABLE} {self.server}: {exc}")
         except (httpx.HTTPError, OSError, ValueError) as exc:
             return Outcome(path, "error", detail=f"{type(exc).__name__}: {exc}")
 
@@ -183,7 +187,7 @@ class BulkClient:
     def _poll(self, job: dict[str, Any]) -> dict[str, Any]:
         etag = None
         while job["status"] not in FINAL:
-            headers = {"If-None-Match": etag} if etag else {}
+            headers: dict[str, str] = {"If-None-Match": etag} if etag else {}
             r = self.http.get(f"/v1/jobs/{job['id']}", headers=headers)
             if r.status_code == 200:
                 job, etag = r.json(), r.headers.get("etag")

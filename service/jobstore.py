@@ -21,7 +21,7 @@ from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import redis
 from redis.backoff import ExponentialBackoff
@@ -97,7 +97,7 @@ class JobRecord:
 
     def to_fields(self) -> dict[str, str]:
         """Flat string mapping for a Redis hash (JSON values except id/status/token)."""
-        out = {}
+        out: dict[str, str] = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             out[f.name] = value if f.name in _RAW_FIELDS else json.dumps(value)
@@ -106,7 +106,8 @@ class JobRecord:
     @classmethod
     def from_fields(cls, fields: dict[str, str]) -> JobRecord:
         """Inverse of :meth:`to_fields`."""
-        kwargs = {k: (v if k in _RAW_FIELDS else json.loads(v)) for k, v in fields.items()}
+        kwargs: dict[str, Any] = {k: (v if k in _RAW_FIELDS else json.loads(v))
+                                  for k, v in fields.items()}
         return cls(**kwargs)
 
 
@@ -250,7 +251,8 @@ class RedisJobStore:
             self._create_capped(job, caps)
             return
         pipe = self._r.pipeline(transaction=True)
-        pipe.hset(self._key(job.id), mapping=job.to_fields())
+        mapping: dict[Any, Any] = job.to_fields()
+        pipe.hset(self._key(job.id), mapping=mapping)
         for idx in (self._idx, self._tidx(job.tenant)):
             pipe.zadd(idx + "all", {job.id: 0})
             pipe.zadd(idx + job.status, {job.id: 0})
@@ -268,7 +270,7 @@ class RedisJobStore:
             raise OverCap(str(which), int(count), limit)
 
     def get(self, job_id: str) -> JobRecord | None:
-        fields = self._r.hgetall(self._key(job_id))
+        fields = cast("dict[str, str]", self._r.hgetall(self._key(job_id)))
         return JobRecord.from_fields(fields) if fields else None
 
     def update(
@@ -288,7 +290,8 @@ class RedisJobStore:
         top = f"({cursor}" if cursor else "+"
         out: builtins.list[JobRecord] = []
         while len(out) < limit:
-            ids = self._r.zrevrangebylex(key, top, "-", start=0, num=limit - len(out))
+            ids = cast("builtins.list[str]",
+                       self._r.zrevrangebylex(key, top, "-", start=0, num=limit - len(out)))
             if not ids:
                 break
             pipe = self._r.pipeline(transaction=False)
@@ -310,7 +313,7 @@ class RedisJobStore:
         return int(sum(pipe.execute()))
 
     def delete(self, job_id: str) -> None:
-        tenant = self._r.hget(self._key(job_id), "tenant") or ""
+        tenant = cast("str | None", self._r.hget(self._key(job_id), "tenant")) or ""
         pipe = self._r.pipeline(transaction=True)
         pipe.delete(self._key(job_id))
         for name in ("all", "expiry", *STATUSES):
@@ -320,7 +323,8 @@ class RedisJobStore:
         pipe.execute()
 
     def expired(self, now: float, limit: int) -> builtins.list[str]:
-        return list(self._r.zrangebyscore(self._idx + "expiry", "-inf", now, start=0, num=limit))
+        return cast("builtins.list[str]", list(
+            self._r.zrangebyscore(self._idx + "expiry", "-inf", now, start=0, num=limit)))
 
     def known(self, ids: Collection[str]) -> set[str]:
         wanted = list(ids)

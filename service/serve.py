@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from autoragdoll.service import logs
+from autoragdoll.service.cli import DefaultsFormatter
 from autoragdoll.service.settings import SERVE_PID_ENV, Settings
 
 log = logging.getLogger("autoragdoll.serve")
@@ -34,8 +36,11 @@ WORKER_STABLE_S = 30.0
 
 def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``serve`` on an argparse subparsers object."""
-    p = subparsers.add_parser("serve", help="run the REST API and a queue worker",
-                              description=__doc__)
+    p = subparsers.add_parser(
+        "serve", help="run the REST API and a queue worker",
+        description="Run the REST API and a queue worker. The API documentation is served at "
+                    "http://HOST:PORT/docs (OpenAPI at /openapi.json).",
+        formatter_class=DefaultsFormatter)
     p.add_argument("--host", help="bind address (AUTORAGDOLL_HOST, default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (AUTORAGDOLL_PORT, default 8000)")
     p.add_argument("--data-dir", type=Path, help="data directory (AUTORAGDOLL_DATA_DIR)")
@@ -73,14 +78,21 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 def add_submit_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``submit`` on an argparse subparsers object."""
-    p = subparsers.add_parser("submit", help="submit many meshes to a server and download results")
+    p = subparsers.add_parser(
+        "submit", help="submit many meshes to a server and download results",
+        description="Submit many meshes to an autoragdoll server and download the results.",
+        formatter_class=DefaultsFormatter)
     p.add_argument("files", nargs="+", type=Path, help="mesh files")
-    p.add_argument("--server", default="http://127.0.0.1:8000", help="service base URL")
-    p.add_argument("--out", type=Path, required=True, help="output directory (OUT/<stem>/...)")
-    p.add_argument("--concurrency", type=int, default=4, help="parallel submissions")
+    p.add_argument("--server", default="http://127.0.0.1:8000", metavar="URL",
+                   help="service base URL")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="output directory (DIR/<stem>/...)")
+    p.add_argument("--concurrency", type=int, default=4, metavar="N",
+                   help="parallel submissions")
     p.add_argument("--wait", action="store_true", help="wait for the jobs and download artifacts")
-    p.add_argument("--options", help="PipelineOptions as a JSON object, for every file")
-    p.add_argument("--api-key", default=os.environ.get("AUTORAGDOLL_API_KEY"),
+    p.add_argument("--options", metavar="JSON",
+                   help="pipeline options as a JSON object, for every file")
+    p.add_argument("--api-key", default=os.environ.get("AUTORAGDOLL_API_KEY"), metavar="KEY",
                    help="API key (default: the AUTORAGDOLL_API_KEY environment variable)")
     p.set_defaults(func=cmd_submit)
     return p
@@ -88,13 +100,17 @@ def add_submit_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def cmd_submit(args: argparse.Namespace) -> int:
     """Run the bulk client; exit status 1 when any file failed."""
-    from autoragdoll.service.client import run_bulk, summary_table
+    from autoragdoll.service.cli import options_json
+    from autoragdoll.service.client import UNREACHABLE, run_bulk, summary_table
 
-    options = json.loads(args.options) if args.options else None
+    options = options_json(args.options) if args.options else None
     outcomes = run_bulk(list(args.files), server=args.server, out=args.out,
                         concurrency=args.concurrency, wait=args.wait, options=options,
                         api_key=args.api_key)
     summary_table(outcomes)
+    if any(o.detail.startswith(UNREACHABLE) for o in outcomes):
+        print(f"autoragdoll: error: {UNREACHABLE} {args.server}; start it with `autoragdoll "
+              "serve` or pass --server URL", file=sys.stderr)
     return 0 if all(o.ok for o in outcomes) else 1
 
 
@@ -113,7 +129,7 @@ def worker_command(settings: Settings) -> list[str]:
     return [sys.executable, "-m", "celery", "-A", "autoragdoll.worker.celery_app", "worker",
             "--pool=prefork", f"--concurrency={settings.worker_concurrency}",
             "-Q", settings.queue, "--without-mingle", "--without-gossip", "--without-heartbeat",
-            "--loglevel=INFO", "--hostname", f"autoragdoll-{os.getpid()}@%h"]
+            f"--loglevel={settings.log_level}", "--hostname", f"autoragdoll-{os.getpid()}@%h"]
 
 
 class WorkerSupervisor:
@@ -237,7 +253,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     settings = _apply_overrides(args)
     _refuse_unprotected(settings)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logs.configure(settings.log_level, settings.log_format)
     mode = f"embedded (SQLite in {settings.data_dir})" if settings.embedded else "Redis"
     log.info("autoragdoll serve: %s mode on http://%s:%d", mode, settings.host, settings.port)
     supervisor = None if args.no_worker else WorkerSupervisor(settings)
@@ -249,7 +265,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         # back: stop the worker (warm shutdown) before the process ends.
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
-        uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+        uvicorn.run(app, host=settings.host, port=settings.port, log_config=None)
     finally:
         if supervisor:
             supervisor.stop()

@@ -63,9 +63,6 @@ class Storage(Protocol):
     def get(self, job_id: str, name: str) -> bytes:
         """The whole blob; FileNotFoundError when absent."""
 
-    def size(self, job_id: str, name: str) -> int:
-        """Blob size in bytes; FileNotFoundError when absent."""
-
     def iter_range(self, job_id: str, name: str, start: int, end: int) -> Iterator[bytes]:
         """Bytes ``start`` to ``end`` inclusive, in chunks."""
 
@@ -120,9 +117,6 @@ class LocalStorage:
 
     def get(self, job_id: str, name: str) -> bytes:
         return self._path(job_id, name).read_bytes()
-
-    def size(self, job_id: str, name: str) -> int:
-        return self._path(job_id, name).stat().st_size
 
     def iter_range(self, job_id: str, name: str, start: int, end: int) -> Iterator[bytes]:
         with self._path(job_id, name).open("rb") as fh:

@@ -227,7 +227,7 @@ def _unit_normals(normals: F64, rot: F64) -> NDArray[np.float32]:
     length = np.linalg.norm(n, axis=1, keepdims=True)
     n = np.where(length > 0.0, n / np.where(length > 0.0, length, 1.0), UP)
     n32 = n.astype(np.float32)
-    return n32 / np.linalg.norm(n32, axis=1, keepdims=True)
+    return np.asarray(n32 / np.linalg.norm(n32, axis=1, keepdims=True), np.float32)
 
 
 def _add_mesh(doc: _Document, mesh: Mesh, skin: SkinWeights, rot: F64,

@@ -90,7 +90,7 @@ def to_mjcf(doll: Ragdoll, skel: Skeleton) -> bytes:
                           body1=doll.bodies[loop.body1].name, body2=doll.bodies[loop.body2].name,
                           anchor=_v(anchor), solref=_v(_contact_solref(doll)), solimp=SOLIMP)
     ET.indent(root)
-    return ET.tostring(root, encoding="utf-8", xml_declaration=False) + b"\n"
+    return bytes(ET.tostring(root, encoding="utf-8", xml_declaration=False)) + b"\n"
 
 
 def body_origin(doll: Ragdoll, index: int) -> F64:

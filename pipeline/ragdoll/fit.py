@@ -135,7 +135,8 @@ def bone_distance(points: F64, joint: I64, skel: Skeleton) -> F64:
     ends = np.array([[pos[k[i % len(k)]] if len(k) else pos[j] for i in range(width)]
                      for j, k in enumerate(kids)])
     a = np.broadcast_to(pos[joint][:, None, :], (len(joint), width, 3))
-    return geometry.paired_segment_distance(points, a, ends[joint]).min(axis=1)
+    return np.asarray(geometry.paired_segment_distance(points, a, ends[joint]).min(axis=1),
+                      np.float64)
 
 
 def segments(owner: I64) -> tuple[list[int], list[I64]]:

@@ -15,11 +15,6 @@ COVERAGE_GROW = 0.05
 MIN_SWING_NORM = 0.3
 
 
-def body_axes(body: Body) -> F64:
-    """(3, 3) rotation matrix of a body (columns: local X, Y, Z in world)."""
-    return body.axes
-
-
 def body_level(body: Body, points: F64) -> F64:
     """Shape level (see :meth:`Shape.level`) of world points (n, 3) with respect to a body."""
     local = (np.asarray(points, np.float64) - body.position) @ body.axes

@@ -160,7 +160,7 @@ def cover_sample(mesh: Mesh, rng: np.random.Generator) -> F64:
     verts = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.rig_mask, bool)]
     if len(verts) > MAX_COVER_POINTS:
         verts = verts[np.sort(rng.choice(len(verts), size=MAX_COVER_POINTS, replace=False))]
-    return verts
+    return np.asarray(verts, np.float64)
 
 
 def _shrink_pair(fits: list[Fit], a: int, b: int, cover: F64, held: NDArray[np.bool_]) -> bool:

@@ -133,7 +133,7 @@ class Ellipsoid(Shape):
 
     def level(self, size: F64, q: F64) -> F64:
         radii = np.broadcast_to(size, (3,))
-        return np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1))
+        return np.asarray(np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1)), np.float64)
 
     def volume(self, size: F64) -> float:
         return 4.0 / 3.0 * math.pi * float(np.prod(size))
@@ -162,7 +162,7 @@ class Sphere(Shape):
 
     def level(self, size: F64, q: F64) -> F64:
         radii = np.full(3, size[0])
-        return np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1))
+        return np.asarray(np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1)), np.float64)
 
     def volume(self, size: F64) -> float:
         return 4.0 / 3.0 * math.pi * float(size[0]) ** 3
@@ -174,10 +174,10 @@ class Sphere(Shape):
         return float(size[0])
 
     def surface_points(self, size: F64) -> F64:
-        return _SPHERE * size[0]
+        return np.asarray(_SPHERE * size[0], np.float64)
 
     def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
-        return _unit_ball(n, rng) * size[0]
+        return np.asarray(_unit_ball(n, rng) * size[0], np.float64)
 
     def radius(self, size: F64) -> float:
         return float(np.asarray(size, np.float64).max())
@@ -192,7 +192,7 @@ class Box(Shape):
     kind = "box"
 
     def level(self, size: F64, q: F64) -> F64:
-        return np.abs(np.asarray(q, np.float64) / size).max(axis=1)
+        return np.asarray(np.abs(np.asarray(q, np.float64) / size).max(axis=1), np.float64)
 
     def volume(self, size: F64) -> float:
         return 8.0 * float(np.prod(size))
@@ -269,7 +269,7 @@ class Capsule(Shape):
         pts = ball * r + np.where(ball[:, 1:2] >= 0, 1.0, -1.0) * np.array([0.0, h, 0.0])
         y = (rng.random(n) * 2.0 - 1.0) * h
         pts[in_cyl] = np.stack([cyl[:, 0], y, cyl[:, 1]], axis=1)[in_cyl]
-        return pts
+        return np.asarray(pts, np.float64)
 
     def radius(self, size: F64) -> float:
         return float(size[0] + size[1])

@@ -135,13 +135,6 @@ def test_load_path_uses_extension(tmp_path: Path) -> None:
     assert mesh.source_format == "ply"
 
 
-def test_from_trimesh_cleans_like_a_load() -> None:
-    box = trimesh.creation.box()
-    box.unmerge_vertices()  # 36 corner copies
-    mesh = mesh_io.from_trimesh(box, source_format="sample")
-    assert len(mesh.vertices) == 8 and mesh.watertight and mesh.source_format == "sample"
-
-
 # ---------------------------------------------------------------------------- detect_format
 
 

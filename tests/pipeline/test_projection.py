@@ -15,6 +15,9 @@ from autoragdoll.pipeline.results import Mesh, Projection, frozen_array
 
 OPTS = PipelineOptions()
 X, Y, Z = np.eye(3)
+# A view whose in-plane point spread is this isotropic (smaller over larger principal
+# variance) fixes no in-plane axes: only its view direction is compared.
+ISOTROPIC_SPREAD = 0.9
 
 
 @functools.cache
@@ -119,7 +122,8 @@ def test_rotation_scale_translation_invariance(name: str) -> None:
     q = projection.run(_transformed(_mesh(name), rot, scale, shift), options=OPTS)
     assert abs(q.basis[2] @ (rot @ p.basis[2])) > _cos_deg(2.0)
     np.testing.assert_allclose(q.area / p.area, scale**2, rtol=0.03)
-    if name != "octopus":  # top view: the in-plane axes of a radially symmetric figure are free
+    spread = np.linalg.eigvalsh(np.cov((p.points - p.points.mean(0)).T))
+    if spread[0] < ISOTROPIC_SPREAD * spread[1]:  # else the in-plane axes are free (radial figure)
         np.testing.assert_allclose(q.basis, p.basis @ rot.T, atol=0.04)
         a = p.points - p.points.mean(0)
         b = (q.points - q.points.mean(0)) / scale

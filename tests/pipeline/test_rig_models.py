@@ -55,17 +55,6 @@ HUMAN_HEIGHT = 1.8
 CHECK_EVERY = 10  # steps between speed / floor / pivot checks
 
 
-# Cases measured to fail on the current skeletons, with the measured value and why. Strict,
-# so CI flags each one as soon as it passes.
-COVERAGE_XFAIL: dict[str, str] = {}
-DROP_XFAIL: dict[str, str] = {}
-
-
-def _cases(xfail: dict[str, str]) -> list[Any]:
-    return [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=xfail[c]))
-            if c in xfail else c for c in CASES]
-
-
 @functools.cache
 def _sample_run(name: str) -> PipelineResult:
     return run_pipeline(samples.to_mesh(samples.make(name)))
@@ -115,7 +104,7 @@ def test_nonadjacent_bodies_do_not_overlap(case: str) -> None:
 @pytest.mark.parametrize("case", CASES)
 def test_loops_close_at_the_cut_point(case: str) -> None:
     """Every skeleton loop's ends meet; its bodies are joined off the tree, collision-free,
-    and MJCF carries one connect or weld each; the cup's handle is closed, its wall welded."""
+    and MJCF carries one connect or weld each."""
     res = case_run(case)
     doll, skel = res.ragdoll, res.skeleton
     height = float(np.ptp(res.mesh.vertices @ np.asarray(res.mesh.up), axis=0))
@@ -126,13 +115,18 @@ def test_loops_close_at_the_cut_point(case: str) -> None:
         pair = (min(c.body1, c.body2), max(c.body1, c.body2))
         assert pair not in tree and pair in set(doll.disabled_collisions)
     assert mujoco.MjModel.from_xml_string(res.artifacts["ragdoll.xml"].decode()).neq == len(doll.loops)
-    if case == "coffee_cup.obj":
-        kinds = [c.kind for c in doll.loops]
-        assert "point" in kinds, "the cup's handle loop is not closed"
-        assert "fixed" in kinds, "the cup wall's halves are not welded"
 
 
-@pytest.mark.parametrize("case", _cases(COVERAGE_XFAIL))
+def test_cup_handle_loop_is_closed_and_its_wall_welded() -> None:
+    """The one shared model with a through-hole handle: its loop gets a point constraint and
+    the two halves of its wall, split from one silhouette branch, a weld."""
+    require_shared_models()
+    kinds = [c.kind for c in case_run("coffee_cup.obj").ragdoll.loops]
+    assert "point" in kinds, "the cup's handle loop is not closed"
+    assert "fixed" in kinds, "the cup wall's halves are not welded"
+
+
+@pytest.mark.parametrize("case", CASES)
 def test_default_shape_covers_the_mesh(case: str) -> None:
     res = case_run(case)
     share = ragdoll.coverage(res.mesh, res.ragdoll)
@@ -157,7 +151,7 @@ def test_mujoco_rest_nothing_moves(case: str) -> None:
     assert worst < REST_MAX_SPEED
 
 
-@pytest.mark.parametrize("case", _cases(DROP_XFAIL))
+@pytest.mark.parametrize("case", CASES)
 def test_mujoco_drop_lands_intact_and_rests(case: str) -> None:
     model, data, doc = _mujoco(case_run(case))
     up = np.array(doc["up_axis"])

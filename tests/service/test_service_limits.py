@@ -6,6 +6,7 @@ from 20 clients against a real deployment."""
 from __future__ import annotations
 
 import collections
+import select
 import socket
 import threading
 import time
@@ -73,15 +74,17 @@ def test_streamed_oversized_body_is_cut_off_near_the_limit(deployment: Deploymen
         payload = b"v 0 0 0\n" * (SEND_CHUNK // 8)
         sock.settimeout(5)
         try:
-            while sent < GIVE_UP_FACTOR * limit:
+            # stop once the server has answered: its 413 is then in our receive buffer
+            while sent < GIVE_UP_FACTOR * limit and not select.select([sock], [], [], 0)[0]:
                 sock.sendall(b"%x\r\n%s\r\n" % (len(payload), payload))
                 sent += len(payload)
         except (BrokenPipeError, ConnectionResetError, TimeoutError):
-            pass  # the server stopped reading: what we want
+            pass  # the server stopped reading and closed: its answer was sent before
         try:
-            status, raw = _read_status(sock)
-        except (ConnectionResetError, OSError):
-            status, raw = 413, b"(reset after 413)"
+            status, raw = _read_status(sock)  # data received before a reset is still read
+        except ConnectionResetError:
+            raise AssertionError(f"the server reset the connection after {sent} bytes "
+                                 "without a readable answer") from None
     assert sent < GIVE_UP_FACTOR * limit, "server kept reading an unbounded upload"
     assert status == 413, raw
     time.sleep(0.1)

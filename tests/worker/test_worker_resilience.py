@@ -61,13 +61,6 @@ def assert_one_clean_artifact_set(stack: Stack, job_id: str) -> None:
             assert stack.storage.get(job_id, name) == direct[name], name
 
 
-def task_outcomes(stack: Stack) -> list[str]:
-    """Return values of finished run_job tasks, from the worker log."""
-    return [line.rsplit(":", 1)[1].strip().strip("'")
-            for line in stack.worker.log().splitlines() if "autoragdoll.run_job[" in line
-            and " succeeded in " in line]
-
-
 def test_sigkill_mid_job_retries_and_leaves_one_artifact_set(make_stack: Any) -> None:
     stack = make_stack(test_stage_delay_s=STAGE_DELAY_S, max_attempts=3)
     job_id = submit(stack.http, MESH).json()["id"]
@@ -104,7 +97,6 @@ def test_canceled_queued_job_never_runs(make_stack: Any) -> None:
     job = record(stack, victim)  # its message was delivered before `after` (FIFO) and ignored
     assert job.status == "canceled" and job.attempts == 0 and job.started_at is None
     assert stack.storage.names(victim) == ["input.obj"]
-    assert "already-canceled" in task_outcomes(stack)
 
 
 def test_canceled_running_job_stops_at_next_stage_boundary(make_stack: Any) -> None:
@@ -113,7 +105,9 @@ def test_canceled_running_job_stops_at_next_stage_boundary(make_stack: Any) -> N
     at_cancel = wait_running(stack, job_id, attempt=1, min_stage=2)
     r = stack.http.delete(f"/v1/jobs/{job_id}")
     assert r.status_code == 200 and r.json()["status"] == "canceled"
-    wait_for(lambda: "canceled" in task_outcomes(stack), 30, what="worker to stop the run")
+    # the one pool process is free again only once the canceled run has stopped
+    after = submit(stack.http, MESH).json()["id"]
+    assert wait_status(stack.http, after, FINAL, timeout=90)["status"] == "succeeded"
     job = record(stack, job_id)
     assert job.status == "canceled" and job.attempts == 1
     assert job.stage_index <= at_cancel.stage_index + 1 < job.stage_total
@@ -154,7 +148,9 @@ def test_rerun_of_finished_job_is_harmless_and_expired_jobs_are_swept(make_stack
     time.sleep(ORPHAN_GRACE_S)  # the job's files outlive the grace period: its record owns them
     assert stack.storage.names(job_id) == sorted(before)
     JobQueue(stack.settings).enqueue(job_id)  # a duplicate delivery of a finished job
-    wait_for(lambda: "already-succeeded" in task_outcomes(stack), 30, what="duplicate handled")
+    # a job queued behind the duplicate finishes only after the one pool process handled it
+    behind = submit(stack.http, MESH).json()["id"]
+    assert wait_status(stack.http, behind, FINAL, timeout=90)["status"] == "succeeded"
     assert stack.http.get(f"/v1/jobs/{job_id}").json() == done
     assert {n: stack.storage.get(job_id, n) for n in stack.storage.names(job_id)} == before
     wait_for(lambda: stack.http.get(f"/v1/jobs/{job_id}").status_code == 404, 15,

@@ -5,13 +5,15 @@ its job instead of leaving it ``running``."""
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 from celery.exceptions import TimeLimitExceeded
-from service_stack import FINAL, Stack, sample_bytes, slow_mesh, submit, wait_status
+from service_stack import FINAL, Stack, sample_bytes, slow_mesh, submit, wait_for, wait_status
 
 from autoragdoll.service.jobstore import (
     FAILED,
@@ -26,15 +28,16 @@ from autoragdoll.service.problems import problem_type
 from autoragdoll.service.settings import Settings
 from autoragdoll.worker.runner import fail_unfinished
 
-SOFT_LIMIT_S = 4.0  # the small mesh must finish under it on a busy 2-core machine
+# The small job run after the slow one, in a fresh pool process after a kill, must finish
+# within the soft limit on a busy 2-core machine (it takes ~2.5 s at a load of 11).
+SOFT_LIMIT_S = 4.0
 HARD_LIMIT_S = 10.0
-# So close to the soft limit that the pool process is mostly killed before the runner can
-# record the failure; the worker's main process then records it (JobTask.on_failure).
-TIGHT_HARD_LIMIT_S = SOFT_LIMIT_S + 0.001
 SMALL_MESH = sample_bytes("humanoid", segments=8)
 NO_REDELIVERY_WAIT_S = 1.5
 # The limits count from the task's start; started_at is stamped a little later, at the claim.
 CLAIM_SLACK_S = 0.2
+# Time the worker's main process takes to kill a pool process past the hard limit and record.
+KILL_SLACK_S = 3.0
 
 
 def record(stack: Stack, job_id: str) -> JobRecord:
@@ -43,22 +46,26 @@ def record(stack: Stack, job_id: str) -> JobRecord:
     return job
 
 
-def task_outcomes(stack: Stack) -> list[str]:
-    """Return values of finished run_job tasks, from the worker log."""
-    return [line.rsplit(":", 1)[1].strip().strip("'")
-            for line in stack.worker.log().splitlines() if "autoragdoll.run_job[" in line
-            and " succeeded in " in line]
+def pool_pid(job: JobRecord) -> int:
+    return int(job.worker.rsplit(":", 1)[1])
 
 
-@pytest.mark.parametrize("hard_limit_s", [HARD_LIMIT_S, TIGHT_HARD_LIMIT_S],
-                         ids=["soft-limit-handled", "hard-limit-kills"])
+@pytest.mark.parametrize("frozen", [False, True], ids=["soft-limit-handled", "hard-limit-kills"])
 def test_time_limit_fails_the_job_once_and_the_worker_keeps_serving(
-        make_stack: Any, hard_limit_s: float) -> None:
-    stack = make_stack(soft_time_limit_s=SOFT_LIMIT_S, hard_time_limit_s=hard_limit_s,
+        make_stack: Any, frozen: bool) -> None:
+    """Past the soft limit the runner records the failure and its pool process serves on;
+    a pool process that cannot (stopped by SIGSTOP, as if stuck in C code) is killed at the
+    hard limit and the worker's main process records the failure (JobTask.on_failure)."""
+    stack = make_stack(soft_time_limit_s=SOFT_LIMIT_S, hard_time_limit_s=HARD_LIMIT_S,
                        max_attempts=3)
     r = submit(stack.http, slow_mesh(), "slow.obj")
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
+    if frozen:
+        running = wait_for(lambda: (j := record(stack, job_id)).status == RUNNING
+                           and j.stage is not None and j, 30, interval=0.01,
+                           what="the slow job to start its first stage")
+        os.kill(pool_pid(running), signal.SIGSTOP)
     job = wait_status(stack.http, job_id, FINAL, timeout=60)
     assert job["status"] == "failed", job
     assert job["error"]["type"] == problem_type("time-limit") and job["error"]["status"] == 422
@@ -67,13 +74,16 @@ def test_time_limit_fails_the_job_once_and_the_worker_keeps_serving(
     rec = record(stack, job_id)
     assert rec.started_at is not None and rec.finished_at is not None
     ran = rec.finished_at - rec.started_at
-    assert SOFT_LIMIT_S - CLAIM_SLACK_S <= ran < HARD_LIMIT_S, ran
-    if hard_limit_s == HARD_LIMIT_S:  # room to spare: the runner itself records the failure
-        assert "time-limit" in task_outcomes(stack)
-    # (no physics preview: the small job must fit in the 1 s soft limit on a busy machine)
+    if frozen:  # recorded by the main process once the hard limit killed the pool process
+        assert HARD_LIMIT_S - CLAIM_SLACK_S <= ran < HARD_LIMIT_S + KILL_SLACK_S, ran
+    else:  # recorded by the runner at the soft limit
+        assert SOFT_LIMIT_S - CLAIM_SLACK_S <= ran < HARD_LIMIT_S, ran
+    # (no physics preview: the small job must fit in the soft limit on a busy machine)
     after = submit(stack.http, SMALL_MESH, options={"physics_preview": False}).json()["id"]
     done = wait_status(stack.http, after, FINAL, timeout=60)
     assert done["status"] == "succeeded" and done["attempts"] == 1, done
+    # the one pool process served on, or (killed) was replaced
+    assert (pool_pid(record(stack, after)) == pool_pid(rec)) is not frozen
     time.sleep(NO_REDELIVERY_WAIT_S)
     again = record(stack, job_id)
     assert again.status == FAILED and again.attempts == 1  # acknowledged, never redelivered
