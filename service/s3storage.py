@@ -176,12 +176,6 @@ class S3Storage:
         with translated(f"get {key}"):
             return bytes(self.client.get_object(Bucket=self.bucket, Key=key)["Body"].read())
 
-    def size(self, job_id: str, name: str) -> int:
-        key = self.key(job_id, name)
-        self.ensure_bucket()
-        with translated(f"head {key}"):
-            return int(self.client.head_object(Bucket=self.bucket, Key=key)["ContentLength"])
-
     def etag(self, job_id: str, name: str) -> str:
         """The store's ETag of a blob (quoted, as S3 sends it)."""
         key = self.key(job_id, name)

@@ -15,7 +15,6 @@ from typing import Any
 import jsonschema
 import mujoco
 import numpy as np
-import pybullet as pb
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -25,7 +24,6 @@ from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import LoopConstraint, Mesh, Ragdoll, Skeleton, frozen_array
 from tests.pipeline.test_gltf_export import assert_clean, validate
 from tests.pipeline.test_physics_mujoco import _pivot_gaps, weld_drift
-from tests.pipeline.test_physics_pybullet import STEP, build
 
 SCHEMA = Path(__file__).resolve().parents[2] / "openapi" / "ragdoll.schema.json"
 WELDED = ("elbow_l", "elbow_r")  # two forearms, free to swing apart unless welded
@@ -98,6 +96,9 @@ def test_mujoco_weld_holds_the_pair_that_otherwise_swings_apart() -> None:
 
 def test_bullet_reads_the_weld_from_json() -> None:
     """Bullet built from ragdoll.json alone: one forearm, spun, turns the other with it."""
+    pb = pytest.importorskip("pybullet")
+    from tests.pipeline.test_physics_pybullet import STEP, build
+
     _, skel, _, welded = _case()
     doc = _doc(welded, skel)
     client = pb.connect(pb.DIRECT)

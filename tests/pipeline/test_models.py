@@ -13,6 +13,10 @@ from tests.pipeline.model_runs import HUMANOIDS, QUADRUPEDS, UNIT_SCALES, run_mo
 from tests.pipeline.skeleton_checks import has_spine, leaves
 
 MODELS = [p.name for p in shared_model_files()] or ["(../shared/models absent)"]
+# Joints of a model with an open surface: at most this share of the rigged box's diagonal
+# outside that box, and from the surface (measured worst: 0.007 and 0.14, teapot).
+OPEN_BOX_MARGIN = 0.02
+OPEN_SURFACE_REACH = 0.2
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -28,8 +32,14 @@ def test_model_rigs_without_crash_and_joints_inside(name: str) -> None:
     share = float(np.mean(rig.contains(skel.positions)))
     if rig.is_watertight:
         assert share == 1.0, f"{name}: {share:.2%} of joints inside"
-    else:  # reported, not asserted: containment is undefined on open surfaces
-        assert 0.0 <= share <= 1.0
+    else:  # containment is undefined on an open surface: joints stay in its box, near it
+        verts = res.mesh.vertices[res.mesh.rig_mask]
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+        size = float(np.linalg.norm(hi - lo))
+        outside = np.maximum(lo - skel.positions, 0.0) + np.maximum(skel.positions - hi, 0.0)
+        assert np.linalg.norm(outside, axis=1).max() <= OPEN_BOX_MARGIN * size, name
+        _, dist, _ = trimesh.proximity.closest_point(rig, skel.positions)
+        assert dist.max() <= OPEN_SURFACE_REACH * size, f"{name}: a joint {dist.max():.3g} off"
 
 
 @pytest.mark.parametrize("name", HUMANOIDS)

@@ -11,11 +11,12 @@ import json
 from typing import Any
 
 import numpy as np
-import pybullet as pb
 import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.pipeline.test_rig_models import SAMPLE_CASES, case_run
+
+pb = pytest.importorskip("pybullet", reason="pybullet (the dev extra) is not installed")
 
 REST_SECONDS = 2.0
 REST_MAX_SPEED = 1e-3  # m/s

@@ -59,15 +59,12 @@ def test_blobs_round_trip_with_ranges_listing_and_deletion(storage: Storage) -> 
     storage.put(JOB, "ragdoll.json", b'{"v": 2}')  # replaced whole
     assert storage.get(JOB, "rigged.glb") == blob
     assert storage.get(JOB, "ragdoll.json") == b'{"v": 2}'
-    assert storage.size(JOB, "rigged.glb") == len(blob)
     assert b"".join(storage.iter_range(JOB, "rigged.glb", 1000, 300_999)) == blob[1000:301_000]
     assert b"".join(storage.iter_range(JOB, "rigged.glb", 5, 5)) == blob[5:6]
     assert storage.names(JOB) == ["ragdoll.json", "rigged.glb"]
     assert storage.names("f" * 32) == []
     with pytest.raises(FileNotFoundError):
         storage.get(JOB, "missing.json")
-    with pytest.raises(FileNotFoundError):
-        storage.size(JOB, "missing.json")
     with pytest.raises(ValueError):
         storage.put(JOB, "../escape", b"x")
     with pytest.raises(ValueError):

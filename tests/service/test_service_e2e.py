@@ -122,8 +122,9 @@ def test_nan_vertices_fail_the_job_with_a_typed_error(deployment: Deployment) ->
     assert job["error"]["stage"] == "mesh_loading" and job["error"]["detail"]
     assert job["artifacts"] == []
     a = dep.http.get(f"/v1/jobs/{job['id']}/artifacts/rigged.glb")
-    assert a.status_code == 422 and a.headers["content-type"] == PROBLEM_MEDIA_TYPE
-    assert a.json()["type"] == problem_type("invalid-geometry")
+    assert a.status_code == 409 and a.headers["content-type"] == PROBLEM_MEDIA_TYPE
+    assert a.json()["type"] == problem_type("job-failed")
+    assert a.json()["error"]["type"] == problem_type("invalid-geometry")
 
 
 def _fifo_was_opened(path: Path) -> bool:

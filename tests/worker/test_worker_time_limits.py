@@ -132,7 +132,7 @@ def test_error_outside_the_pipeline_fails_the_job_but_spares_finished_ones(
     failed = store.get(job.id)
     assert failed is not None and failed.error is not None
     assert failed.error["type"] == problem_type("internal-error")
-    assert "disk full" in failed.error["detail"]
+    assert "disk full" not in failed.error["detail"] and job.id in failed.error["detail"]
     done = _running(store)
     store.update(done.id, expect={RUNNING}, changes={"status": SUCCEEDED})
     assert fail_unfinished(done.id, OSError("late"), store=store,
