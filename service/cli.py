@@ -195,7 +195,7 @@ def _cmd_rig(args: argparse.Namespace) -> int:
         render.render_all(result, out / "debug", png=False)
     t = result.timings["total"]
     print(f"rigged {path.name}: {len(result.skeleton.names)} joints, "
-          f"{len(result.ragdoll.bodies) if result.ragdoll else 0} bodies, {t:.2f} s -> {out}")
+          f"{len(result.ragdoll.bodies)} bodies, {t:.2f} s -> {out}")
     return 0
 
 
