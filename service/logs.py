@@ -46,15 +46,21 @@ class JobFilter(logging.Filter):
 
 class JsonFormatter(logging.Formatter):
     """One JSON object per record: time (UTC ISO 8601), level, logger, message, the job id,
-    any ``extra=`` fields (stage, duration_s, ...), and the traceback of an exception."""
+    any ``extra=`` fields (stage, duration_s, ...), and the traceback of an exception. A
+    message that is itself a JSON object contributes its keys instead of a message."""
 
     def format(self, record: logging.LogRecord) -> str:
         out: dict[str, Any] = {
             "time": dt.datetime.fromtimestamp(record.created, dt.UTC).isoformat(timespec="milliseconds"),
             "level": record.levelname,
             "logger": record.name,
-            "message": record.getMessage(),
         }
+        message = record.getMessage()
+        structured = _json_object(message)
+        if structured is None:
+            out["message"] = message
+        else:  # a logger that writes JSON lines itself (the audit log): its keys, not a string
+            out.update({k: v for k, v in structured.items() if k not in out})
         for key, value in vars(record).items():
             if key not in _STANDARD and value is not None:
                 out[key] = value if _jsonable(value) else repr(value)
@@ -63,6 +69,17 @@ class JsonFormatter(logging.Formatter):
         elif record.exc_text:
             out["traceback"] = record.exc_text
         return json.dumps(out, ensure_ascii=False)
+
+
+def _json_object(text: str) -> dict[str, Any] | None:
+    """``text`` parsed, when it is a JSON object; else None."""
+    if not text.startswith("{"):
+        return None
+    try:
+        value = json.loads(text)
+    except ValueError:
+        return None
+    return value if isinstance(value, dict) else None
 
 
 def _jsonable(value: Any) -> bool:

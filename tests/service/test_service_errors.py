@@ -158,9 +158,11 @@ def test_log_lines_are_json_with_job_id_stage_and_duration(json_log: io.StringIO
         except ValueError:
             logging.getLogger("autoragdoll.test").exception("it broke")
     logging.getLogger("autoragdoll.test").warning("outside")
+    logging.getLogger("autoragdoll.audit").info(json.dumps({"audit": "job.state", "to": "running"}))
     lines = [json.loads(line) for line in json_log.getvalue().splitlines()]
-    assert [line["message"] for line in lines][1:] == ["it broke", "outside"]
-    stage, broke, outside = lines
+    assert [line.get("message") for line in lines][1:] == ["it broke", "outside", None]
+    stage, broke, outside, audit = lines
+    assert audit["audit"] == "job.state" and audit["to"] == "running" and audit["level"] == "INFO"
     assert stage["job_id"] == "abc123" and stage["stage"] == "projection"
     assert stage["duration_s"] == pytest.approx(timer.stages["projection"], abs=1e-6)
     assert stage["level"] == "INFO" and stage["logger"] == "autoragdoll.pipeline"
