@@ -365,7 +365,7 @@ def _node_trs(node: pygltflib.Node) -> tuple[F64, F64, F64]:
 
 def _node_matrix(node: pygltflib.Node) -> F64:
     t, q, s = _node_trs(node)
-    return _compose(t[None], q[None], s[None])[0]
+    return np.asarray(_compose(t[None], q[None], s[None])[0], np.float64)
 
 
 def _compose(t: F64, q: F64, s: F64) -> F64:

@@ -35,6 +35,11 @@ def job_context(job_id: str) -> Iterator[None]:
         _JOB_ID.reset(token)
 
 
+def current_job_id() -> str | None:
+    """The job id of the current job context, if any."""
+    return _JOB_ID.get()
+
+
 class JobFilter(logging.Filter):
     """Stamps ``record.job_id`` from the current job context unless the caller set one."""
 

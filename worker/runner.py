@@ -34,6 +34,7 @@ from autoragdoll.service.jobstore import (
     JobRecord,
     JobStore,
 )
+from autoragdoll.service.logs import job_context
 from autoragdoll.service.problems import error_record, is_disk_full, service_error
 from autoragdoll.service.settings import Settings
 from autoragdoll.service.storage import Storage, StorageUnavailable, input_name
@@ -58,7 +59,13 @@ def worker_name() -> str:
 
 
 def run_job(job_id: str, *, store: JobStore, storage: Storage, settings: Settings) -> str:
-    """Run one delivery of ``job_id``; returns the outcome (for logs and tests)."""
+    """Run one delivery of ``job_id``; returns the outcome (for logs and tests). Every log
+    record of the delivery, the pipeline's own included, carries the job id."""
+    with job_context(job_id):
+        return _deliver(job_id, store=store, storage=storage, settings=settings)
+
+
+def _deliver(job_id: str, *, store: JobStore, storage: Storage, settings: Settings) -> str:
     job = store.get(job_id)
     if job is None:
         return "missing"

@@ -15,6 +15,7 @@ nothing the child sends is unpickled by the parent.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import resource
@@ -29,9 +30,11 @@ from typing import Any
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.service.logs import current_job_id
 from autoragdoll.service.problems import error_record, service_error
 from autoragdoll.worker.lifeline import die_with_parent
 
+log = logging.getLogger("autoragdoll.worker")
 MIB = 1024 * 1024
 _LEN = struct.Struct(">I")
 READ_BYTES = 1 << 20
@@ -330,7 +333,11 @@ def _child_main(fd: int, parent: int, data: bytes, file_type: str, options: Pipe
     except BaseException as exc:  # every other failure still becomes a typed record
         if _looks_like_memory(exc, limits):
             return _report(channel, memory_error(limits, stage[0]), EXIT_MEMORY)
-        return _report(channel, error_record(exc, stage=stage[0]), EXIT_UNREPORTED)
+        # the record says only that the log has the details: the traceback goes there
+        log.error("the pipeline failed with an internal error", exc_info=exc,
+                  extra={"stage": stage[0], "error": "internal-error"})
+        return _report(channel, error_record(exc, stage=stage[0], job_id=current_job_id()),
+                       EXIT_UNREPORTED)
 
 
 def _report(channel: _Channel, record: dict[str, Any], fallback: int) -> int:

@@ -8,6 +8,7 @@ import io
 import json
 import logging
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -77,21 +78,32 @@ def test_degenerate_skeleton_fails_the_job_with_its_stage(
 
 def test_internal_error_is_generic_to_the_client_and_logged_with_the_job_id(
         api: TestClient, api_settings: Settings, monkeypatch: pytest.MonkeyPatch,
-        caplog: pytest.LogCaptureFixture) -> None:
+        tmp_path: Path) -> None:
     def broken(*_: Any, **__: Any) -> None:
         raise RuntimeError(SECRET)
 
     monkeypatch.setattr(skinning, "run", broken)
-    with caplog.at_level(logging.INFO):
-        job = _failed_job(api, api_settings)
+    log_path = tmp_path / "worker.log"
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level)
+    with log_path.open("w") as stream:  # a real file: the pipeline's child process logs too
+        logs.configure("INFO", "json", stream)
+        try:
+            job = _failed_job(api, api_settings)
+        finally:
+            root.handlers[:] = saved[0]
+            root.setLevel(saved[1])
     error = job["error"]
-    assert error["type"] == problem_type("internal-error")
+    assert error["type"] == problem_type("internal-error") and error["stage"] == "skinning"
     assert SECRET not in json.dumps(job) and "RuntimeError" not in error["detail"]
     assert job["id"] in error["detail"]
-    logged = [r for r in caplog.records if r.exc_info and getattr(r, "job_id", None) == job["id"]]
-    assert len(logged) == 1 and SECRET in str(logged[0].exc_info[1])
-    stages = [r for r in caplog.records if getattr(r, "stage", None) == "decomposition"]
-    assert stages and stages[0].duration_s >= 0.0  # the pipeline logged its stages
+    lines = [json.loads(line) for line in log_path.read_text().splitlines()]
+    mine = [line for line in lines if line.get("job_id") == job["id"]]
+    tracebacks = [line for line in mine if SECRET in line.get("traceback", "")]
+    assert len(tracebacks) == 1 and tracebacks[0]["level"] == "ERROR"
+    stages = {line["stage"]: line["duration_s"] for line in mine if "duration_s" in line}
+    assert {"mesh_loading", "projection", "skeleton"} <= set(stages)  # the pipeline's stages
+    assert all(d >= 0.0 for d in stages.values())
     _assert_artifact_is_409_with(api, job, "internal-error")
 
 

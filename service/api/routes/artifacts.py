@@ -11,7 +11,7 @@ from fastapi.responses import StreamingResponse
 from autoragdoll.service.api.deps import JobDep, SettingsDep, StorageDep
 from autoragdoll.service.api.errors import ProblemError, problem_responses
 from autoragdoll.service.api.routes.jobs import etag_matches
-from autoragdoll.service.api.schemas import ARTIFACT_MEDIA_TYPES
+from autoragdoll.service.api.schemas import ARTIFACT_MEDIA_TYPES, JobError
 from autoragdoll.service.jobstore import FAILED, SUCCEEDED, UNFINISHED
 from autoragdoll.service.problems import problem
 
@@ -101,5 +101,5 @@ def _not_available(status: str, error: dict[str, Any] | None, retry_after_s: int
     if status == FAILED and error:
         return ProblemError(problem(
             "job-failed", f"the job failed at stage {error.get('stage', 'unknown')}: "
-            f"{error.get('detail', '')}", error=error))
+            f"{error.get('detail', '')}", error=JobError.model_validate(error).model_dump()))
     return ProblemError(problem("job-not-succeeded", f"the job is {status}"))
