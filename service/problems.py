@@ -18,6 +18,7 @@ PROBLEM_TYPE_PREFIX = "urn:autoragdoll:problem:"
 # HTTP status of each pipeline error code (autoragdoll.pipeline.errors); any other is 422.
 PIPELINE_STATUS: dict[str, int] = {
     "unsupported-format": 415,
+    "unsupported-extension": 415,
     "mesh-too-large": 413,
     "canceled": 409,
 }

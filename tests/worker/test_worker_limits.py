@@ -72,7 +72,8 @@ def test_a_job_past_a_resource_limit_fails_typed_and_the_worker_keeps_serving(
         assert resources["cpu_s"] >= 0.9 * CPU_LIMIT_S
     done = wait_status(stack.http, small, FINAL, timeout=120)
     assert done["status"] == "succeeded", done  # same worker, next job
-    assert stack.http.get(f"/v1/jobs/{big}/artifacts/rigged.glb").status_code == 422
+    artifact = stack.http.get(f"/v1/jobs/{big}/artifacts/rigged.glb")
+    assert artifact.status_code == 409 and artifact.json()["error"]["type"] == error["type"]
     assert stack.worker.proc is not None and stack.worker.proc.poll() is None
 
 
