@@ -17,7 +17,7 @@ import asyncio
 import json
 import time
 from collections.abc import AsyncIterator
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -47,9 +47,10 @@ EVENT_SCHEMA = {
         "id": {"type": "string"},
     },
 }
-_STREAM_DOC = {200: {"description": "An event stream (text/event-stream) of `job` and `deleted` "
-                     "events; comment lines keep the connection alive.",
-                     "content": {EVENT_STREAM: {"schema": EVENT_SCHEMA}}}}
+_STREAM_DOC: dict[int | str, dict[str, Any]] = {200: {
+    "description": "An event stream (text/event-stream) of `job` and `deleted` events; comment "
+                   "lines keep the connection alive.",
+    "content": {EVENT_STREAM: {"schema": EVENT_SCHEMA}}}}
 
 
 def sse(event: str, data: str, event_id: str | None = None) -> bytes:
