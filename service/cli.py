@@ -97,8 +97,6 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("input", type=Path, help="mesh file (glb, gltf, obj, stl, ply or off)")
     r.add_argument("-o", "--outdir", required=True, type=Path, metavar="OUTDIR",
                    help="output directory (created if missing)")
-    r.add_argument("--debug-images", action="store_true",
-                   help="also render the stage pictures into OUTDIR/debug")
     add_option_flags(r)
     r.set_defaults(func=_cmd_rig)
     t = sub.add_parser("retarget", help="play a humanoid clip from CLIP.glb on the humanoid "
