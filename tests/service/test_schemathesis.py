@@ -42,7 +42,7 @@ def test_schemathesis_finds_no_server_error_and_no_spec_violation(tmp_path: Path
                                                                   mode: str) -> None:
     kwargs = settings_kwargs(tmp_path / "data", None, max_upload_bytes=200_000,
                              rate_limit_per_s=1000.0, rate_limit_burst=1000,
-                             events_max_s=2.0)  # event streams end soon (clients reconnect)
+                             events_max_s=0.3, events_poll_s=0.1)  # streams end soon
     headers: list[str] = []
     if mode == "keys":
         plaintext, record = new_key("fuzz")
