@@ -355,6 +355,31 @@ _SQLITE_TENANT_COLUMN = "ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAUL
 _SQLITE_TENANT_INDEX = "CREATE INDEX IF NOT EXISTS jobs_tenant ON jobs (tenant, status, id)"
 
 
+def sqlite_connection(local: threading.local, path: Path) -> sqlite3.Connection:
+    """This process's and thread's connection to the SQLite file ``path`` (WAL, full sync),
+    kept on ``local``; never shared across a fork."""
+    con: sqlite3.Connection | None = getattr(local, "con", None)
+    if con is None or local.pid != os.getpid():
+        con = sqlite3.connect(path, timeout=SQLITE_BUSY_TIMEOUT_S, isolation_level=None,
+                              check_same_thread=False)
+        con.execute("PRAGMA journal_mode=WAL")
+        con.execute("PRAGMA synchronous=FULL")
+        local.con, local.pid = con, os.getpid()
+    return con
+
+
+@contextmanager
+def sqlite_transaction(con: sqlite3.Connection) -> Iterator[sqlite3.Connection]:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` on ``con``, rolled back on any exception."""
+    con.execute("BEGIN IMMEDIATE")
+    try:
+        yield con
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
+    con.execute("COMMIT")
+
+
 class SqliteJobStore:
     """Job records in one SQLite file (WAL), shared by the API and worker processes."""
 
@@ -376,26 +401,10 @@ class SqliteJobStore:
         return self._path
 
     def _con(self) -> sqlite3.Connection:
-        """One connection per process and thread (never shared across a fork)."""
-        con = getattr(self._local, "con", None)
-        if con is None or self._local.pid != os.getpid():
-            con = sqlite3.connect(self._path, timeout=SQLITE_BUSY_TIMEOUT_S, isolation_level=None,
-                                  check_same_thread=False)
-            con.execute("PRAGMA journal_mode=WAL")
-            con.execute("PRAGMA synchronous=FULL")
-            self._local.con, self._local.pid = con, os.getpid()
-        return con
+        return sqlite_connection(self._local, self._path)
 
-    @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
-        con = self._con()
-        con.execute("BEGIN IMMEDIATE")
-        try:
-            yield con
-        except BaseException:
-            con.execute("ROLLBACK")
-            raise
-        con.execute("COMMIT")
+    def _tx(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
+        return sqlite_transaction(self._con())
 
     def create(self, job: JobRecord, caps: Caps | None = None) -> None:
         with self._tx() as con:

@@ -13,21 +13,25 @@ import base64
 import hashlib
 import hmac
 import json
-import os
 import re
 import secrets
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import redis
 
-from autoragdoll.service.jobstore import RedisJobStore, SqliteJobStore, open_store
+from autoragdoll.service.jobstore import (
+    RedisJobStore,
+    SqliteJobStore,
+    open_store,
+    sqlite_connection,
+    sqlite_transaction,
+)
 from autoragdoll.service.settings import Settings
 
 KEY_PREFIX = "ard_"
@@ -290,25 +294,10 @@ class SqliteAccessStore:
         self._bucket_lock = threading.Lock()
 
     def _con(self) -> sqlite3.Connection:
-        """One connection per process and thread (never shared across a fork)."""
-        con = getattr(self._local, "con", None)
-        if con is None or self._local.pid != os.getpid():
-            con = sqlite3.connect(self._path, timeout=30.0, isolation_level=None,
-                                  check_same_thread=False)
-            con.execute("PRAGMA journal_mode=WAL")
-            self._local.con, self._local.pid = con, os.getpid()
-        return con
+        return sqlite_connection(self._local, self._path)
 
-    @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
-        con = self._con()
-        con.execute("BEGIN IMMEDIATE")
-        try:
-            yield con
-        except BaseException:
-            con.execute("ROLLBACK")
-            raise
-        con.execute("COMMIT")
+    def _tx(self) -> AbstractContextManager[sqlite3.Connection]:
+        return sqlite_transaction(self._con())
 
     def _put_key(self, con: sqlite3.Connection, key: ApiKey) -> None:
         con.execute("INSERT OR REPLACE INTO api_keys (id, record) VALUES (?, ?)",

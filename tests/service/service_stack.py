@@ -33,7 +33,7 @@ from fastapi.testclient import TestClient
 
 from autoragdoll.pipeline import samples
 from autoragdoll.service.app import create_app
-from autoragdoll.service.jobstore import JobStore, open_store
+from autoragdoll.service.jobstore import JobRecord, JobStore, open_store
 from autoragdoll.service.settings import Settings
 from autoragdoll.service.storage import Storage, open_storage
 
@@ -376,3 +376,15 @@ class Stack:
         """End the deployment once its test is done (its keys and files are discarded)."""
         self._client.__exit__(None, None, None)
         self.worker.stop(graceful=False)
+
+
+def record(stack: Any, job_id: str) -> JobRecord:
+    """The record of ``job_id`` in ``stack.store`` (which must hold it)."""
+    job = stack.store.get(job_id)
+    assert job is not None
+    return job
+
+
+def pool_pid(job: JobRecord) -> int:
+    """The pid of the pool process that claimed ``job`` (its worker id ends in ``:pid``)."""
+    return int(job.worker.rsplit(":", 1)[1])

@@ -21,6 +21,8 @@ from service_stack import (
     Worker,
     delete_prefix,
     direct_artifacts,
+    pool_pid,
+    record,
     sample_bytes,
     settings_kwargs,
     submit,
@@ -36,16 +38,6 @@ JOBS = 4
 PUBLISH_DELAY_S = 1.0
 ARTIFACTS = ["diagnostics.json", "preview.glb", "ragdoll.json", "ragdoll.xml", "rigged.glb",
              "skeleton.json", "timings.json"]
-
-
-def record(stack: Any, job_id: str) -> JobRecord:
-    job = stack.store.get(job_id)
-    assert job is not None
-    return job
-
-
-def pool_pid(job: JobRecord) -> int:
-    return int(job.worker.rsplit(":", 1)[1])
 
 
 def wait_running(stack: Any, job_id: str, *, min_stage: int) -> JobRecord:

@@ -11,7 +11,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from service_stack import FINAL, Stack, sample_bytes, slow_mesh, submit, wait_for, wait_status
+from service_stack import (
+    FINAL,
+    pool_pid,
+    record,
+    sample_bytes,
+    slow_mesh,
+    submit,
+    wait_for,
+    wait_status,
+)
 
 from autoragdoll.service.api.schemas import job_public
 from autoragdoll.service.jobstore import QUEUED, RUNNING, JobRecord, SqliteJobStore, new_job_id
@@ -26,16 +35,6 @@ SMALL_MESH = sample_bytes("humanoid", segments=8)
 MEMORY_LIMIT_MB = 1200
 CPU_LIMIT_S = 1.2
 FREED_WITHIN_S = 2.0
-
-
-def record(stack: Stack, job_id: str) -> JobRecord:
-    job = stack.store.get(job_id)
-    assert job is not None
-    return job
-
-
-def pool_pid(job: JobRecord) -> int:
-    return int(job.worker.rsplit(":", 1)[1])
 
 
 def children(pid: int) -> set[int]:

@@ -16,6 +16,8 @@ from service_stack import (
     RedisServer,
     Stack,
     direct_artifacts,
+    pool_pid,
+    record,
     sample_bytes,
     submit,
     wait_for,
@@ -33,21 +35,11 @@ STAGE_DELAY_S = 0.4
 ORPHAN_GRACE_S = 1.0
 
 
-def record(stack: Stack, job_id: str) -> JobRecord:
-    job = stack.store.get(job_id)
-    assert job is not None
-    return job
-
-
 def wait_running(stack: Stack, job_id: str, *, attempt: int, min_stage: int = 1) -> JobRecord:
     """The record once attempt ``attempt`` has started stage ``min_stage`` or later."""
     return wait_for(lambda: (j := record(stack, job_id)).status == "running"
                     and j.attempts == attempt and j.stage_index >= min_stage and j,
                     60, what=f"attempt {attempt} of {job_id} running")
-
-
-def pool_pid(job: JobRecord) -> int:
-    return int(job.worker.rsplit(":", 1)[1])
 
 
 def assert_one_clean_artifact_set(stack: Stack, job_id: str) -> None:

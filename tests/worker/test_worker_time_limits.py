@@ -13,7 +13,16 @@ from typing import Any
 
 import pytest
 from celery.exceptions import TimeLimitExceeded
-from service_stack import FINAL, Stack, sample_bytes, slow_mesh, submit, wait_for, wait_status
+from service_stack import (
+    FINAL,
+    pool_pid,
+    record,
+    sample_bytes,
+    slow_mesh,
+    submit,
+    wait_for,
+    wait_status,
+)
 
 from autoragdoll.service.jobstore import (
     FAILED,
@@ -38,16 +47,6 @@ NO_REDELIVERY_WAIT_S = 1.5
 CLAIM_SLACK_S = 0.2
 # Time the worker's main process takes to kill a pool process past the hard limit and record.
 KILL_SLACK_S = 3.0
-
-
-def record(stack: Stack, job_id: str) -> JobRecord:
-    job = stack.store.get(job_id)
-    assert job is not None
-    return job
-
-
-def pool_pid(job: JobRecord) -> int:
-    return int(job.worker.rsplit(":", 1)[1])
 
 
 @pytest.mark.parametrize("frozen", [False, True], ids=["soft-limit-handled", "hard-limit-kills"])
