@@ -9,6 +9,7 @@ ever results from a capsule with no cylinder left (:meth:`Capsule.finish`).
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from typing import ClassVar
 
 import numpy as np
@@ -42,42 +43,43 @@ def _unit_ball(n: int, rng: np.random.Generator) -> F64:
     return ball
 
 
-class Shape:
-    """A solid body shape centred at its local origin. Subclasses set ``kind``."""
+class Shape(ABC):
+    """A solid body shape centred at its local origin. Subclasses set ``kind`` and define
+    every abstract method."""
 
     kind: ClassVar[ShapeKind]
 
+    @abstractmethod
     def level(self, size: F64, q: F64) -> F64:
         """Scale s at which each local point q (n, 3) lies on the surface scaled by s.
 
         A point is inside the body when its level is <= 1 and inside the body grown by g
         when its level is <= 1 + g (uniform scaling about the centre).
         """
-        raise NotImplementedError
 
+    @abstractmethod
     def volume(self, size: F64) -> float:
         """Volume (m^3 for sizes in metres)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def principal_inertia(self, size: F64, mass: float) -> F64:
         """(3,) principal moments of the solid of the given mass about its centre, local axes."""
-        raise NotImplementedError
 
+    @abstractmethod
     def support(self, size: F64, d: F64) -> float:
         """Half-width along local unit direction d (centre to tangent plane)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def surface_points(self, size: F64) -> F64:
         """(k, 3) points on the surface, local frame."""
-        raise NotImplementedError
 
+    @abstractmethod
     def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
         """(n, 3) points uniformly distributed inside, local frame."""
-        raise NotImplementedError
 
+    @abstractmethod
     def radius(self, size: F64) -> float:
         """Radius of the smallest centred sphere holding the body."""
-        raise NotImplementedError
 
     def reach(self, size: F64) -> float:
         """A centred radius holding the body, as bodies being fitted are bounded
