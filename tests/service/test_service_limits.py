@@ -6,6 +6,7 @@ from 20 clients against a real deployment."""
 from __future__ import annotations
 
 import collections
+import re
 import select
 import socket
 import threading
@@ -42,14 +43,26 @@ def _head(dep: Deployment, extra: str) -> bytes:
             f"Content-Type: multipart/form-data; boundary={boundary}\r\n{extra}\r\n").encode()
 
 
-def _read_status(sock: socket.socket) -> tuple[int, bytes]:
-    data = b""
+def _read_rest(sock: socket.socket, data: bytes) -> bytes:
+    """Read on from `data` until the headers and the Content-Length body have arrived."""
     sock.settimeout(10)
-    while b"\r\n\r\n" not in data:
-        chunk = sock.recv(65536)
+    while True:
+        head, sep, body = data.partition(b"\r\n\r\n")
+        if sep:
+            m = re.search(rb"(?im)^content-length:\s*(\d+)", head)
+            if m is None or len(body) >= int(m.group(1)):
+                return data
+        try:
+            chunk = sock.recv(65536)
+        except OSError:
+            return data
         if not chunk:
-            break
+            return data
         data += chunk
+
+
+def _read_status(sock: socket.socket) -> tuple[int, bytes]:
+    data = _read_rest(sock, b"")
     return int(data.split(b" ", 2)[1]), data
 
 
@@ -188,6 +201,7 @@ def test_slow_upload_meets_the_deadline_and_holds_no_one(limited: dict[str, Any]
                 raw += sock.recv(65536)
                 if b"\r\n\r\n" in raw:
                     status = int(raw.split(b" ", 2)[1])
+                    raw = _read_rest(sock, raw)
             except TimeoutError:
                 pass
         if status is None:
