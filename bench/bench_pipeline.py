@@ -50,7 +50,7 @@ def _make_mesh(target: int, figure: str, folder: Path) -> tuple[Path, int]:
     return path, best[0]
 
 
-def _child(path: str, backend: str, cpu: bool) -> None:
+def _child(path: str, backend: str, cpu: bool, preview: bool = True) -> None:
     """Run the pipeline once on ``path`` and print one JSON line of measurements."""
     if backend == "fallback":
         sys.modules["embreex"] = None  # type: ignore[assignment]  # import embreex now fails
@@ -66,10 +66,11 @@ def _child(path: str, backend: str, cpu: bool) -> None:
     if cpu:
         StageTimer.clock = time.process_time  # type: ignore[method-assign]
     tiny = samples.make("humanoid", segments=6).mesh.export(file_type="glb")
-    run_pipeline(MeshSource(tiny, "glb"), PipelineOptions())  # imports and first calls
+    opts = PipelineOptions(physics_preview=preview)
+    run_pipeline(MeshSource(tiny, "glb"), opts)  # imports and first calls
     data = Path(path).read_bytes()
     t0, c0 = time.perf_counter(), time.process_time()
-    res = run_pipeline(MeshSource(data, "glb"), PipelineOptions())
+    res = run_pipeline(MeshSource(data, "glb"), opts)
     wall, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     load = float("inf")
@@ -85,11 +86,11 @@ def _child(path: str, backend: str, cpu: bool) -> None:
     }))
 
 
-def _run_child(path: Path, backend: str, cpu: bool) -> dict[str, object]:
+def _run_child(path: Path, backend: str, cpu: bool, preview: bool = True) -> dict[str, object]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
            "MKL_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "bench.bench_pipeline", "--child", str(path), backend,
-           *(["--cpu"] if cpu else [])]
+           *(["--cpu"] if cpu else []), *([] if preview else ["--no-preview"])]
     if hasattr(os, "sched_getaffinity"):
         core = min(os.sched_getaffinity(0))
         cmd = ["taskset", "-c", str(core), *cmd] if _has_taskset() else cmd
@@ -117,10 +118,12 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
     ap.add_argument("--cpu", action="store_true",
                     help="time stages in process CPU seconds (a machine shared with other work)")
+    ap.add_argument("--no-preview", action="store_true",
+                    help="run with physics_preview off (its column stays 0)")
     ap.add_argument("--child", nargs=2, metavar=("GLB", "BACKEND"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        _child(*args.child, cpu=args.cpu)
+        _child(*args.child, cpu=args.cpu, preview=not args.no_preview)
         return
     from autoragdoll.pipeline.orchestrator import STAGES
 
@@ -138,7 +141,7 @@ def main() -> None:
         for size in (int(s) for s in args.sizes.split(",")):
             path, _ = _make_mesh(size, args.figure, Path(tmp))
             for backend in args.backends.split(","):
-                row = _run_child(path, backend, args.cpu)
+                row = _run_child(path, backend, args.cpu, preview=not args.no_preview)
                 st: dict[str, float] = row["stages"]  # type: ignore[assignment]
                 n, total = int(row["vertices"]), float(row["total"])  # type: ignore[arg-type]
                 load = float(row["load"])  # type: ignore[arg-type]

@@ -150,6 +150,52 @@ def sample_surface(vertices: F64, faces: I64, count: int, rng: np.random.Generat
     return sample_triangles(tri, triangle_areas(tri), count, rng)
 
 
+def closest_point(tm: trimesh.Trimesh, points: F64) -> tuple[F64, F64, I64]:
+    """Closest surface point of each point (p, 3): points (p, 3), distances (p,), face ids (p,).
+
+    The nearest vertex bounds the distance; faces whose box meets that cube are the
+    candidates (as in ``trimesh.proximity.closest_point``, without building its R-tree over
+    every face: the few points asked about are tested against the faces' boxes one axis at
+    a time). Of the faces equally near (the point is nearest an edge or a vertex) the one
+    whose normal points most at the point wins, whatever order the faces come in.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    faces = np.asarray(tm.faces, np.int64).reshape(-1, 3)
+    verts = np.asarray(tm.vertices, np.float64)
+    if len(pts) == 0 or len(faces) == 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64)
+    corner = [np.ascontiguousarray(verts[faces[:, c]].T) for c in range(3)]  # (3, m) each
+    lo = np.minimum(np.minimum(corner[0], corner[1]), corner[2])
+    hi = np.maximum(np.maximum(corner[0], corner[1]), corner[2])
+    mask = np.zeros(len(verts), bool)
+    mask[faces] = True
+    used = verts[mask]
+    tol = trimesh.tol.merge
+    cand_pt, cand_face = [], []
+    for i, q in enumerate(pts):
+        d = float(np.sqrt(np.min(((used - q) ** 2).sum(axis=1)))) + tol
+        f = np.flatnonzero((lo[0] <= q[0] + d) & (hi[0] >= q[0] - d))
+        for k in (1, 2):
+            f = f[(lo[k, f] <= q[k] + d) & (hi[k, f] >= q[k] - d)]
+        cand_pt.append(np.full(len(f), i, np.int64))
+        cand_face.append(f)
+    pi, fi = np.concatenate(cand_pt), np.concatenate(cand_face)
+    close = trimesh.triangles.closest_point(verts[faces[fi]], pts[pi])
+    vec = pts[pi] - close
+    dist2 = np.einsum("ij,ij->i", vec, vec)
+    best2 = np.full(len(pts), np.inf)
+    np.minimum.at(best2, pi, dist2)
+    # of the faces equally near (a closest point on an edge or a vertex), the one whose
+    # normal points most at the point wins; then the lower face id
+    tied = (dist2 - best2[pi] < tol) & (best2[pi] > tol)
+    normal = np.asarray(tm.face_normals, np.float64)[fi]  # cached: callers use it too
+    facing = np.where(tied, np.einsum("ij,ij->i", normal, vec), -np.inf)
+    order = np.lexsort((fi, -facing, dist2 - best2[pi] >= tol, pi))
+    first = order[np.searchsorted(pi[order], np.arange(len(pts)))]
+    return (np.asarray(close[first], np.float64), np.sqrt(dist2[first]),
+            np.asarray(fi[first], np.int64))
+
+
 # ----------------------------------------------------------------------------- rays
 
 

@@ -14,11 +14,10 @@ from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
-import trimesh
 
 from autoragdoll.pipeline import biped_template, bone_names, classification, quadruped_template
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.geometry import RigSurface, is_watertight, segment_distance
+from autoragdoll.pipeline.geometry import RigSurface, closest_point, is_watertight, segment_distance
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     F64,
@@ -530,7 +529,7 @@ def _pull_inside(surface: RigSurface, positions: F64, axis_points: F64) -> F64:
     if not out.any():
         return positions
     fixed = positions.copy()
-    closest, _, tri = trimesh.proximity.closest_point(rig, positions[out])
+    closest, _, tri = closest_point(rig, positions[out])
     inward = -rig.face_normals[tri]
     eps = 1e-6 * float(rig.scale)
     origins = closest + eps * inward

@@ -225,3 +225,27 @@ def test_grid_stays_bounded_for_long_slanted_slivers() -> None:
                                 np.arange(400))
         brute[i] = bool((ok & (t <= 2.0)).any())
     assert np.array_equal(grid.occluded(o, d, np.full(200, 2.0)), brute)
+
+
+def test_closest_point_matches_trimesh() -> None:
+    """The R-tree-free closest point finds trimesh's distances and points; of equally near
+    faces it takes the one facing the point."""
+    from autoragdoll.pipeline import samples
+    from autoragdoll.pipeline.geometry import closest_point
+
+    tm = samples.make("humanoid", segments=12).mesh
+    rng = np.random.default_rng(3)
+    lo, hi = tm.bounds
+    pts = np.vstack([lo + (hi - lo) * rng.random((30, 3)),
+                     tm.vertices[rng.integers(0, len(tm.vertices), 20)] * 1.02])
+    ref, ref_d, _ = trimesh.proximity.closest_point(tm, pts)
+    got, got_d, tri = closest_point(tm, pts)
+    np.testing.assert_allclose(got_d, ref_d, atol=1e-6)
+    same = np.linalg.norm(got - ref, axis=1) < 1e-9  # equally near faces may meet apart
+    assert same.mean() > 0.9
+    close = trimesh.triangles.closest_point(tm.triangles[tri], pts)
+    np.testing.assert_allclose(close, got, atol=1e-12)
+    facing = np.einsum("ij,ij->i", tm.face_normals[tri], pts - got)
+    outside = ~tm.contains(pts)
+    assert outside.sum() > 10
+    assert (facing[outside] >= -1e-9).all(), "outside points get a face that looks at them"
