@@ -7,6 +7,12 @@ world-aligned at bind pose (origin at its pivot, the root's at its centre of mas
 body's motion is its frame's pose now times the inverse of its bind pose; a skin joint
 moves with its own body, or with its nearest ancestor's when it has none (as in
 rigged.glb), and a joint with neither stays at bind pose.
+
+The preview runs ragdoll.xml with its noslip passes off (PREVIEW_NOSLIP_ITERATIONS). Those
+passes stop the slow creep of resting contacts, which matters to a long simulation in an
+engine but not to a 3 s picture, and they are most of the step's cost: on the octopus
+sample the drop took 6.0 s of CPU with them and 1.1 s without, and the end pose moved by
+0.5% of the model's extent.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from autoragdoll.pipeline.results import F64, Mesh, PhysicsPreview, Ragdoll, Ske
 PREVIEW_SECONDS = 3.0
 PREVIEW_FPS = 30
 DROP_HEIGHT_SHARE = 0.5  # the root starts this share of the model's height above bind pose
+PREVIEW_NOSLIP_ITERATIONS = 0  # ragdoll.xml's own noslip passes are off in the preview
 
 
 def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
@@ -40,6 +47,7 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
         fps: int = PREVIEW_FPS) -> PhysicsPreview:
     """Simulate the drop and sample every joint's world rotation and position."""
     model = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(doll, skel).decode())
+    model.opt.noslip_iterations = PREVIEW_NOSLIP_ITERATIONS
     data = mujoco.MjData(model)
     up = np.asarray(doll.up, np.float64)
     up = up / np.linalg.norm(up)

@@ -23,6 +23,9 @@ CHECK_EVERY = 5  # steps between floor / pivot checks
 FLOOR_TOLERANCE = 0.01  # share of the model's height
 PIVOT_TOLERANCE = 0.02  # share of the model's height
 END_MAX_SPEED = 0.05  # m/s
+# A landing may still be rocking when DROP_SECONDS is up (its trajectory is chaotic and moves
+# with the engine's version); it must come to rest within this much more time.
+SETTLE_GRACE_SECONDS = 2.0
 
 
 @cache
@@ -46,6 +49,16 @@ def _body_speeds(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, b, v, 0)
         out.append(np.linalg.norm(v[3:]))
     return np.array(out)
+
+
+def settle(model: mujoco.MjModel, data: mujoco.MjData, max_speed: float, seconds: float) -> float:
+    """Step on, at most `seconds`, until every body is slower than `max_speed`; the last speed."""
+    speed = float(_body_speeds(model, data).max())
+    end = data.time + seconds
+    while speed >= max_speed and data.time < end:
+        mujoco.mj_step(model, data, nstep=CHECK_EVERY)
+        speed = float(_body_speeds(model, data).max())
+    return speed
 
 
 def _lowest_points(model: mujoco.MjModel, data: mujoco.MjData, up: np.ndarray) -> np.ndarray:
@@ -164,7 +177,7 @@ def test_drop_lands_intact_and_comes_to_rest(name: str) -> None:
     assert [int(w.number) for w in data.warning] == [0] * len(data.warning)
     assert lowest - floor > -FLOOR_TOLERANCE * height
     assert gap < PIVOT_TOLERANCE * height
-    assert float(_body_speeds(model, data).max()) < END_MAX_SPEED
+    assert settle(model, data, END_MAX_SPEED, SETTLE_GRACE_SECONDS) < END_MAX_SPEED
     # It really fell onto the floor: it touches it at the end, well below where it started.
     assert any(0 in (data.contact[k].geom1, data.contact[k].geom2) for k in range(data.ncon))
     assert _lowest_points(model, data, up).min() < start_low + 0.5 * height - 0.1 * height

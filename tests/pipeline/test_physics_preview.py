@@ -15,6 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autoragdoll.pipeline import preview, samples
+from autoragdoll.pipeline.export import mjcf
 from autoragdoll.pipeline.export.gltf import preview_local_poses, read_json, up_rotation
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import run_pipeline
@@ -99,7 +100,9 @@ def test_joints_move_with_their_bodies_and_the_figure_falls_and_lands(name: str)
     # First frame: the bind pose raised by half the height; last: down near the floor.
     bind = np.asarray(skel.positions, np.float64)
     lift = motion.positions[0] - bind
-    assert np.allclose(lift, preview.DROP_HEIGHT_SHARE * height * up, atol=1e-6)
+    # ragdoll.xml writes DIGITS significant digits, and nested body offsets add their rounding
+    digits_tol = 10.0 ** (1 - mjcf.DIGITS) * height
+    assert np.allclose(lift, preview.DROP_HEIGHT_SHARE * height * up, atol=digits_tol)
     start_low = float((motion.positions[0] @ up).min())
     end_low = float((motion.positions[-1] @ up).min())
     floor = float(heights.min())

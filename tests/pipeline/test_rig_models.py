@@ -32,7 +32,14 @@ from autoragdoll.pipeline.results import PipelineResult, Ragdoll
 from tests.conftest import require_shared_models, shared_model_files
 from tests.pipeline.model_runs import run_model
 from tests.pipeline.test_gltf_export import assert_clean, assert_skin_follows_bodies, validate
-from tests.pipeline.test_physics_mujoco import _body_speeds, _lowest_points, _pivot_gaps, weld_drift
+from tests.pipeline.test_physics_mujoco import (
+    SETTLE_GRACE_SECONDS,
+    _body_speeds,
+    _lowest_points,
+    _pivot_gaps,
+    settle,
+    weld_drift,
+)
 
 SAMPLE_CASES = [f"sample:{n}" for n in samples.NAMES]
 MODEL_CASES = [p.name for p in shared_model_files()]
@@ -172,7 +179,7 @@ def test_mujoco_drop_lands_intact_and_rests(case: str) -> None:
     assert lowest - floor > -FLOOR_TOLERANCE * height
     assert gap < PIVOT_TOLERANCE * height  # tree joints and loop constraints alike
     assert drift < WELD_MAX_DRIFT, f"a weld turned by {math.degrees(drift):.1f} degrees"
-    assert float(_body_speeds(model, data).max()) < END_MAX_SPEED * scale
+    assert settle(model, data, END_MAX_SPEED * scale, SETTLE_GRACE_SECONDS * scale) < END_MAX_SPEED * scale
     # It really fell: it touches the floor at the end, well below where it started.
     assert any(0 in (data.contact[k].geom1, data.contact[k].geom2) for k in range(data.ncon))
     assert _lowest_points(model, data, up).min() < start_low + 0.4 * height
