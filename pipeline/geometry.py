@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 TINY = float(np.finfo(np.float64).tiny)  # floor of every denominator
 REL_EPS = 1e-9  # lengths below this share of the model size are zero
 RAY_EPS_REL = 1e-4  # ray start offset and end slack, share of the model size
-DISTANCE_CHUNK = 65_536  # points per block of a point-to-segment distance matrix
+DISTANCE_CHUNK = 8_192  # points per block of a point-to-segment distance matrix (fits in cache)
 
 
 # ----------------------------------------------------------------------------- measures
@@ -46,13 +46,24 @@ def model_size(vertices: F64) -> float:
     return float(np.linalg.norm(np.ptp(v, axis=0))) or 1.0
 
 
-def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
-    """Distances (p, s) and closest points (p, s, 3) from points (p, 3) to segments a-b (s, 3)."""
+def segment_params(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
+    """Distances (p, s) from points (p, 3) to segments a-b (s, 3), and the parameter in
+    [0, 1] of each closest point along its segment (p, s); the distance one coordinate at
+    a time (the same sums as ``np.linalg.norm``), without (p, s, 3) closest points."""
     ab = b - a
     length2 = np.maximum((ab * ab).sum(axis=1), TINY)
-    t = np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / length2
-    closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.linalg.norm(points[:, None, :] - closest, axis=2), closest
+    t = np.clip(np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / length2, 0.0, 1.0)
+    acc = np.zeros_like(t)
+    for k in range(3):
+        dk = points[:, k, None] - (a[None, :, k] + t * ab[None, :, k])
+        acc += dk * dk
+    return np.sqrt(acc), t
+
+
+def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
+    """Distances (p, s) and closest points (p, s, 3) from points (p, 3) to segments a-b (s, 3)."""
+    d, t = segment_params(points, a, b)
+    return d, a[None] + t[..., None] * (b - a)[None]
 
 
 def paired_segment_distance(points: F64, a: F64, b: F64) -> F64:
@@ -68,7 +79,7 @@ def segment_distance(points: F64, a: F64, b: F64) -> F64:
     """(p, s) distances from points (p, 3) to segments a-b (s, 3), in blocks of points."""
     out = np.empty((len(points), len(a)), np.float64)
     for lo in range(0, len(points), DISTANCE_CHUNK):
-        out[lo:lo + DISTANCE_CHUNK] = segment_distances(points[lo:lo + DISTANCE_CHUNK], a, b)[0]
+        out[lo:lo + DISTANCE_CHUNK] = segment_params(points[lo:lo + DISTANCE_CHUNK], a, b)[0]
     return out
 
 

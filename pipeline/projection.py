@@ -123,7 +123,7 @@ def rigged_faces(mesh: Mesh) -> tuple[F64, NDArray[np.int64]]:
 def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64]) -> None:
     """Raise DegenerateMesh for a flat rigged part, or a closed one of no volume: it has no
     body to rig, and its masses would be arbitrary."""
-    used = verts[np.unique(faces)]
+    used = verts[used_vertices(faces, len(verts))]
     share = geometry.thickness_share(used)
     if share < geometry.FLAT_SHARE:
         raise DegenerateMesh(

@@ -48,7 +48,7 @@ from autoragdoll.pipeline.geometry import (
     TINY,
     RigSurface,
     model_size,
-    segment_distances,
+    segment_params,
     submesh,
 )
 from autoragdoll.pipeline.options import PipelineOptions
@@ -125,14 +125,14 @@ def _nearest_bones(points: F64, a: F64, b: F64, k: int) -> tuple[I64, F64, F64]:
     near = np.empty((p, k, 3), dtype=np.float64)
     for lo in range(0, p, DISTANCE_CHUNK):
         hi = min(lo + DISTANCE_CHUNK, p)
-        d, c = segment_distances(points[lo:hi], a, b)
+        d, t = segment_params(points[lo:hi], a, b)
         part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.tile(
             np.arange(d.shape[1]), (hi - lo, 1))
         order = np.argsort(np.take_along_axis(d, part, axis=1), axis=1, kind="stable")
         sel = np.take_along_axis(part, order, axis=1)
         ids[lo:hi] = sel
         dist[lo:hi] = np.take_along_axis(d, sel, axis=1)
-        near[lo:hi] = np.take_along_axis(c, sel[..., None], axis=1)
+        near[lo:hi] = a[sel] + np.take_along_axis(t, sel, axis=1)[..., None] * (b - a)[sel]
     return ids, dist, near
 
 
