@@ -82,8 +82,9 @@ def _lowest_points(model: mujoco.MjModel, data: mujoco.MjData, up: np.ndarray) -
     return np.array(out)
 
 
-def _local_pivots(doc: dict[str, Any]) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
-    """Each tree and loop constraint's pivot in its two bodies' frames (from ragdoll.json)."""
+def _local_pivots(doc: dict[str, Any]) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
+    """Each tree and loop constraint's two body names and its pivot in either body's frame
+    ((n, 3) each), from ragdoll.json."""
     bodies = {b["name"]: b for b in doc["bodies"]}
 
     def local(name: str, p: np.ndarray) -> np.ndarray:
@@ -92,7 +93,9 @@ def _local_pivots(doc: dict[str, Any]) -> list[tuple[str, str, np.ndarray, np.nd
 
     pairs = [(c["parent"], c["child"], c["pivot"]) for c in doc["constraints"]]
     pairs += [(c["body1"], c["body2"], c["pivot"]) for c in doc.get("loop_constraints", [])]
-    return [(a, b, local(a, np.array(p)), local(b, np.array(p))) for a, b, p in pairs]
+    la = np.array([local(a, np.array(p)) for a, _, p in pairs]).reshape(-1, 3)
+    lb = np.array([local(b, np.array(p)) for _, b, p in pairs]).reshape(-1, 3)
+    return [a for a, _, _ in pairs], [b for _, b, _ in pairs], la, lb
 
 
 def weld_drift(model: mujoco.MjModel, data: mujoco.MjData, doc: dict[str, Any]) -> np.ndarray:
@@ -111,13 +114,22 @@ def weld_drift(model: mujoco.MjModel, data: mujoco.MjData, doc: dict[str, Any]) 
 
 def _pivot_gaps(model: mujoco.MjModel, data: mujoco.MjData, doc: dict[str, Any]) -> np.ndarray:
     """World distance between each pivot as carried by the parent and by the child."""
-    gaps = []
-    for parent, child, lp, lc in _local_pivots(doc):
-        p, c = model.body(parent).id, model.body(child).id
-        wp = data.xipos[p] + data.ximat[p].reshape(3, 3) @ lp
-        wc = data.xipos[c] + data.ximat[c].reshape(3, 3) @ lc
-        gaps.append(np.linalg.norm(wp - wc))
-    return np.array(gaps)
+    key = (id(model), id(doc))
+    if key not in _PIVOTS:  # bodies' ids and local pivots, once per model and document
+        names_a, names_b, la, lb = _local_pivots(doc)
+        ids_a = np.array([model.body(n).id for n in names_a], np.int64)
+        ids_b = np.array([model.body(n).id for n in names_b], np.int64)
+        _PIVOTS.clear()
+        _PIVOTS[key] = (model, doc, ids_a, ids_b, la, lb)
+    _, _, ids_a, ids_b, la, lb = _PIVOTS[key]
+    rot = data.ximat.reshape(-1, 3, 3)
+    wa = data.xipos[ids_a] + np.einsum("nij,nj->ni", rot[ids_a], la)
+    wb = data.xipos[ids_b] + np.einsum("nij,nj->ni", rot[ids_b], lb)
+    return np.asarray(np.linalg.norm(wa - wb, axis=1))
+
+
+# The last model's pivots (the model and document are kept so their ids stay theirs).
+_PIVOTS: dict[tuple[int, int], tuple[Any, ...]] = {}
 
 
 @pytest.mark.parametrize("shape", ["capsule", "ellipsoid", "box"])
