@@ -119,12 +119,18 @@ def _fit_and_separate(
     joints, groups = fitting.segments(label)
     scale = float(np.ptp(pts, axis=0).max())
     shape = shape_of(options.shape)
+    fitted: dict[tuple[int, bytes], Fit] = {}  # a segment a merge left alone fits the same
+
+    def fit(j: int, g: I64) -> Fit:
+        key = (j, g.tobytes())
+        if key not in fitted:
+            fitted[key] = fitting.fit_segment(pts[g], skel, j, shape, scale,
+                                              whole=len(np.unique(label[g])) > 1)
+        return fitted[key].copy()
+
     for _ in range(merge.MAX_MERGE_ROUNDS):
         body_parent = fitting.body_tree(skel, joints)
-        fits = [
-            fitting.fit_segment(pts[g], skel, j, shape, scale, whole=len(np.unique(label[g])) > 1)
-            for j, g in zip(joints, groups, strict=True)
-        ]
+        fits = [fit(j, g) for j, g in zip(joints, groups, strict=True)]
         fitting.cover(fits, [fitting.vertex_points(pts, g, n_vert) for g in groups])
         gone = merge.swallowed(fits, groups, body_parent, rng)
         if not gone:
@@ -171,12 +177,15 @@ def _own_volumes(fits: list[Fit], seed: int) -> F64:
     """
     rng = np.random.default_rng(seed)
     out = np.zeros(len(fits))
+    near: list[list[int]] = [[] for _ in fits]  # bodies whose bounding spheres meet
+    for a, b in fitting.near_pairs(fits):
+        near[a].append(b)
+        near[b].append(a)
     for i, f in enumerate(fits):
         pts = f.sample_inside(OVERLAP_SAMPLES, rng)
         k = np.ones(len(pts))
-        for j, g in enumerate(fits):
-            if j != i:
-                k += g.level(pts) <= 1.0
+        for j in sorted(near[i]):
+            k += fits[j].level(pts) <= 1.0
         out[i] = f.volume() * float(np.mean(1.0 / k))
     return out
 
@@ -200,7 +209,10 @@ def mesh_volume(mesh: Mesh) -> float:
     faces = mesh.faces[np.asarray(mesh.rig_mask, bool)[mesh.faces].all(axis=1)]
     tri = np.asarray(mesh.vertices, np.float64)[faces]
     tri = tri - tri.reshape(-1, 3).mean(axis=0)
-    return abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
+    b, c = tri[:, 1], tri[:, 2]
+    cross = np.stack([b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1], b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2],
+                      b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]], axis=1)  # np.cross's own sums
+    return abs(float(np.einsum("ij,ij->i", tri[:, 0], cross).sum()) / 6.0)
 
 
 def _quat(axes: F64) -> F64:
