@@ -64,8 +64,8 @@ def run_pipeline(
     """Run the whole pipeline on a mesh (or raw bytes) and return every result.
 
     ``progress(stage, index, total)`` is called before each stage, and
-    ``progress(stage, index, total, fraction)`` from within long stages (refinement,
-    skinning) with the finished share of the stage; raising
+    ``progress(stage, index, total, fraction)`` from within long stages (skinning,
+    physics_preview) with the finished share of the stage; raising
     :class:`autoragdoll.pipeline.errors.Canceled` from it stops the run at that check.
     """
     opts = options or PipelineOptions()
@@ -123,8 +123,8 @@ def run_pipeline(
         doll = ragdoll.run(mesh, skel, options=opts)
     motion = None
     if opts.physics_preview and doll.bodies:
-        with timer.stage("physics_preview"):
-            motion = preview.run(mesh, skel, doll)
+        with timer.stage("physics_preview") as report:
+            motion = preview.run(mesh, skel, doll, progress=report)
     with timer.stage("export"):
         artifacts = {
             "skeleton.json": documents.skeleton_json(skel),

@@ -22,12 +22,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from autoragdoll.pipeline.export import mjcf
-from autoragdoll.pipeline.results import F64, Mesh, PhysicsPreview, Ragdoll, Skeleton
+from autoragdoll.pipeline.results import F64, Mesh, PhysicsPreview, Progress, Ragdoll, Skeleton
 
 PREVIEW_SECONDS = 3.0
 PREVIEW_FPS = 30
 DROP_HEIGHT_SHARE = 0.5  # the root starts this share of the model's height above bind pose
 PREVIEW_NOSLIP_ITERATIONS = 0  # ragdoll.xml's own noslip passes are off in the preview
+PROGRESS_EVERY_FRAMES = 10
 
 
 def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
@@ -44,8 +45,13 @@ def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
 
 
 def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_SECONDS,
-        fps: int = PREVIEW_FPS) -> PhysicsPreview:
-    """Simulate the drop and sample every joint's world rotation and position."""
+        fps: int = PREVIEW_FPS, progress: Progress | None = None) -> PhysicsPreview:
+    """Simulate the drop and sample every joint's world rotation and position.
+
+    ``progress(f)`` is called with the simulated share of the drop every
+    PROGRESS_EVERY_FRAMES frames (it may raise to stop the run).
+    """
+    report = progress or (lambda f: None)
     model = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(doll, skel).decode())
     model.opt.noslip_iterations = PREVIEW_NOSLIP_ITERATIONS
     data = mujoco.MjData(model)
@@ -67,6 +73,8 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
             steps += 1
         rots[f] = data.xmat[ids].reshape(-1, 3, 3)
         origins[f] = data.xpos[ids]
+        if f % PROGRESS_EVERY_FRAMES == 0:
+            report(f / frames)
     finite = bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
     positions, quats = _joint_poses(doll, skel, rots, origins, bind_origin)
     return PhysicsPreview(

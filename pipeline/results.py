@@ -6,6 +6,7 @@ Every stage is a pure function from some of these to a new one. Shapes are given
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -25,6 +26,9 @@ TRIANGLE_CLASS_NAMES = ("junction", "sleeve", "terminal", "isolated")
 ShapeKind = Literal["ellipsoid", "capsule", "box", "sphere"]
 SHAPE_KINDS: tuple[ShapeKind, ...] = ("ellipsoid", "capsule", "box", "sphere")
 LoopKind = Literal["point", "fixed"]
+# A long stage's progress report: called with the finished share of the stage (0..1); it
+# may raise (errors.Canceled) to stop the run at that check.
+Progress = Callable[[float], None]
 
 
 def frozen_array(a: Any, dtype: Any = None) -> Any:

@@ -141,8 +141,9 @@ class Ellipsoid(Shape):
         return 4.0 / 3.0 * math.pi * float(np.prod(size))
 
     def principal_inertia(self, size: F64, mass: float) -> F64:
-        a2 = np.asarray(size, np.float64) ** 2
-        return mass / 5.0 * np.array([a2[1] + a2[2], a2[0] + a2[2], a2[0] + a2[1]])
+        a2: F64 = np.asarray(size, np.float64) ** 2
+        out: F64 = (a2.sum() - a2) * (mass / 5.0)  # (b² + c², a² + c², a² + b²)
+        return out
 
     def support(self, size: F64, d: F64) -> float:
         return float(np.sqrt(((d * size) ** 2).sum()))
@@ -200,8 +201,9 @@ class Box(Shape):
         return 8.0 * float(np.prod(size))
 
     def principal_inertia(self, size: F64, mass: float) -> F64:
-        a2 = np.asarray(size, np.float64) ** 2
-        return mass / 3.0 * np.array([a2[1] + a2[2], a2[0] + a2[2], a2[0] + a2[1]])
+        a2: F64 = np.asarray(size, np.float64) ** 2
+        out: F64 = (a2.sum() - a2) * (mass / 3.0)  # (b² + c², a² + c², a² + b²)
+        return out
 
     def support(self, size: F64, d: F64) -> float:
         return float((np.abs(d) * size).sum())

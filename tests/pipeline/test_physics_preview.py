@@ -115,3 +115,23 @@ def test_option_turns_the_preview_off() -> None:
     result = run_pipeline(mesh, PipelineOptions(physics_preview=False))
     assert "preview.glb" not in result.artifacts
     assert "physics_preview" not in result.timings["stages"]
+
+
+def test_preview_reports_rising_progress_and_stops_when_the_hook_raises() -> None:
+    s = samples.make("humanoid", segments=8)
+    result = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False))
+    seen: list[float] = []
+    preview.run(result.mesh, result.skeleton, result.ragdoll, progress=seen.append)
+    frames = int(round(preview.PREVIEW_SECONDS * preview.PREVIEW_FPS)) + 1
+    assert len(seen) == -(-frames // preview.PROGRESS_EVERY_FRAMES)
+    assert seen == sorted(seen) and seen[0] == 0.0 and 0.8 < seen[-1] < 1.0
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_half(f: float) -> None:
+        if f >= 0.5:
+            raise Stop
+
+    with pytest.raises(Stop):
+        preview.run(result.mesh, result.skeleton, result.ragdoll, progress=stop_at_half)
