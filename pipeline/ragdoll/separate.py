@@ -97,11 +97,19 @@ def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: in
     adjacent = {(min(a, b), max(a, b)) for a, b in edges}
     rng = np.random.default_rng(seed)
     held = np.array([f.level(cover) <= 1.0 + COVERAGE_GROW for f in fits])
+    seen: dict[tuple[bytes, bytes], bool] = {}  # apart() of pairs of body states tested
+
+    def is_apart(a: Fit, b: Fit) -> bool:
+        key = (_state(a), _state(b))
+        if key not in seen:
+            seen[key] = apart(a, b)
+        return seen[key]
+
     for rounds in range(MAX_SHRINK_ROUNDS):
         offenders = [
             (a, b) for a, b in near_pairs(fits)
             if (overlap(fits[a], fits[b], rng) > ADJACENT_OVERLAP_LIMIT
-                if (a, b) in adjacent else not apart(fits[a], fits[b]))
+                if (a, b) in adjacent else not is_apart(fits[a], fits[b]))
         ]
         if not offenders:
             return rounds
@@ -111,6 +119,11 @@ def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: in
         if not moved:
             return rounds
     return MAX_SHRINK_ROUNDS
+
+
+def _state(f: Fit) -> bytes:
+    """Everything :func:`apart` reads of a body: shape, axes, centre and size."""
+    return f.shape.kind.encode() + f.axes.tobytes() + f.centre.tobytes() + f.size.tobytes()
 
 
 def _regrow(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: int) -> None:
