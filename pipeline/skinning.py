@@ -63,10 +63,12 @@ TIE_RTOL = 1e-3  # bones this close (relatively) to the nearest visible one shar
 MIN_DISTANCE_REL = 1e-4  # floor of d(v), relative to the bounding-box diagonal
 AREA_FLOOR_REL = 1e-6  # floor of a vertex area, relative to the mean vertex area
 MIN_WEIGHT = 1e-3  # weights below this are dropped before renormalising
+PRUNE_CHUNK = 65_536  # rows pruned per block
 EXACT_MAX_VERTICES = 250_000  # rigged vertices solved exactly; more use the two-level solve
 COARSE_VERTICES = 45_000  # aggregates the two-level solve aims at
 JACOBI_OMEGA = 2.0 / 3.0  # damping of the prolongation smoother and the Jacobi steps
 SMOOTH_STEPS = 2  # Jacobi steps on the full system after the coarse solve
+SMOOTH_BLOCK = 4  # weight columns smoothed together
 PROLONG_STEPS = 2  # Jacobi smoothings of the piecewise-constant prolongation
 
 
@@ -86,14 +88,22 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
     a = np.asarray(skel.positions, dtype=np.float64)[bones[:, 0]]
     b = np.asarray(skel.positions, dtype=np.float64)[bones[:, 1]]
     drivers, bone_driver = np.unique(bones[:, 0], return_inverse=True)
-    dense = np.zeros((n, len(drivers)), dtype=np.float64)
     rig = np.asarray(mesh.rig_mask, dtype=bool)
-    if rig.any():
-        rays = _occluders(mesh, surface)
-        dense[rig] = _heat_weights(mesh, rig, a, b, bone_driver, len(drivers), rays, report)
-    if (~rig).any():
+    if rig.all():  # the solve's own array, no (n, j) copy
+        dense = _heat_weights(mesh, rig, a, b, bone_driver, len(drivers), _occluders(mesh, surface),
+                              report)
+    else:
+        dense = np.zeros((n, len(drivers)), dtype=np.float64)
+        if rig.any():
+            rays = _occluders(mesh, surface)
+            dense[rig] = _heat_weights(mesh, rig, a, b, bone_driver, len(drivers), rays, report)
         dense[~rig] = _rigid_weights(mesh, ~rig, a, b, bone_driver, len(drivers))
-    slot, weights = _prune(dense, options.max_influences)
+    slot = np.empty((n, SLOTS), np.int64)
+    weights = np.empty((n, SLOTS), np.float64)
+    for lo in range(0, n, PRUNE_CHUNK):  # row blocks: no (n, j) temporaries
+        slot[lo:lo + PRUNE_CHUNK], weights[lo:lo + PRUNE_CHUNK] = _prune(
+            dense[lo:lo + PRUNE_CHUNK], options.max_influences)
+    del dense
     joints = np.where(weights > 0.0, drivers[slot], 0)
     report(1.0)
     return SkinWeights(joints=frozen_array(joints, np.int64), weights=frozen_array(weights, np.float64))
@@ -203,12 +213,16 @@ def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
         e2 = tri[:, (c + 2) % 3] - tri[:, c]
         cot[:, c] = np.where(double_area > 0.0, np.einsum("fk,fk->f", e1, e2) / safe, 0.0)
     cot = np.clip(cot, 0.0, None)
+    del tri, e1, e2, safe
     # the angle at corner c faces the edge joining corners c+1 and c+2
-    i = np.concatenate([faces[:, (c + 1) % 3] for c in range(3)])
-    j = np.concatenate([faces[:, (c + 2) % 3] for c in range(3)])
+    index = np.int32 if n < 2**31 else np.int64  # what scipy would index with anyway
+    i = np.concatenate([faces[:, (c + 1) % 3] for c in range(3)]).astype(index)
+    j = np.concatenate([faces[:, (c + 2) % 3] for c in range(3)]).astype(index)
     w = 0.5 * cot.T.ravel()
+    del cot
     off = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                         shape=(n, n))
+    del i, j, w
     stiffness = sp.diags(np.asarray(off.sum(axis=1)).ravel()) - off
     area = np.bincount(faces.ravel(), weights=np.repeat(0.5 * double_area / 3.0, 3),
                        minlength=n).astype(np.float64)
@@ -230,10 +244,13 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     component = np.asarray(mesh.component, dtype=np.int64)[kept]
     visible = _blind_components_see_all(visible, component)
     heat, target = _heat_sources(dist, ids, visible, bone_driver, n_drivers, dmin)
+    del ids, dist, near, visible
     stiffness, area = cotangent_stiffness(verts, faces)
     area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), TINY))
     system = (stiffness + sp.diags(area * heat)).tocsc()
-    rhs = (area * heat)[:, None] * target
+    del stiffness
+    target *= (area * heat)[:, None]  # the right-hand side, in place
+    rhs = target
     report(0.55)
     if len(verts) <= EXACT_MAX_VERTICES:
         return _solve_exact(system, rhs)
@@ -291,8 +308,10 @@ def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, faces: I64,
     report(0.7)
     x = prolong @ _solve_exact(coarse, prolong.T @ rhs)
     report(0.85)
-    for _ in range(SMOOTH_STEPS):
-        x += JACOBI_OMEGA * inv_diag[:, None] * (rhs - a @ x)
+    for lo in range(0, x.shape[1], SMOOTH_BLOCK):  # columns are independent: bounded memory
+        cols = slice(lo, lo + SMOOTH_BLOCK)
+        for _ in range(SMOOTH_STEPS):
+            x[:, cols] += JACOBI_OMEGA * inv_diag[:, None] * (rhs[:, cols] - a @ x[:, cols])
     return np.asarray(x, dtype=np.float64)
 
 
