@@ -67,11 +67,20 @@ def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
 
 
 def paired_segment_distance(points: F64, a: F64, b: F64) -> F64:
-    """(p, w) distances from each point (p, 3) to its own w segments a-b (p, w, 3)."""
-    ab = b - a
-    p = points[:, None, :]
-    t = np.clip(((p - a) * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=2), TINY), 0.0, 1.0)
-    out: F64 = np.linalg.norm(p - (a + t[..., None] * ab), axis=2)
+    """(p, w) distances from each point (p, 3) to its own w segments a-b (p, w, 3).
+
+    One coordinate at a time (the same sums, in the same order, as over the last axis)."""
+    p = [points[:, None, k] for k in range(3)]
+    ak = [a[..., k] for k in range(3)]
+    ab = [b[..., k] - ak[k] for k in range(3)]
+    num = (p[0] - ak[0]) * ab[0] + (p[1] - ak[1]) * ab[1] + (p[2] - ak[2]) * ab[2]
+    den = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]
+    t = np.clip(num / np.maximum(den, TINY), 0.0, 1.0)
+    acc = np.zeros_like(t)
+    for k in range(3):
+        dk = p[k] - (ak[k] + t * ab[k])
+        acc += dk * dk
+    out: F64 = np.sqrt(acc)
     return out
 
 

@@ -10,6 +10,8 @@ or translated mesh gets the corresponding view.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -222,15 +224,23 @@ class _Raster:
         a, b = _plane_axes(dirs, self.frame)
         ix = self._index(self.centred @ a.T)
         iy = self._index(self.centred @ b.T)
-        flat = (ix * n + iy + np.arange(len(dirs))[None, :] * n * n).ravel()
+        ix *= n
+        ix += iy
+        offset: NDArray[np.signedinteger[Any]] = (np.arange(len(dirs)) * (n * n)).astype(ix.dtype)
+        ix += offset[None, :]
         occupied = np.zeros(len(dirs) * n * n, bool)
-        occupied[flat] = True
-        result: F64 = occupied.reshape(len(dirs), -1).sum(axis=1) * self.cell**2
+        occupied[ix.ravel()] = True
+        count = np.count_nonzero(occupied.reshape(len(dirs), -1), axis=1)
+        result: F64 = count * self.cell**2
         return result
 
-    def _index(self, coord: F64) -> NDArray[np.int64]:
-        """Cell index in [0, cells] (coordinates lie within +-radius)."""
-        return ((coord + self.radius) * (1.0 / self.cell)).astype(np.int64)
+    def _index(self, coord: F64) -> NDArray[np.signedinteger[Any]]:
+        """Cell index in [0, cells] (coordinates lie within +-radius), as int32 while that
+        holds the flat index of a whole chunk, DIRECTION_CHUNK x (cells + 1)^2."""
+        wide = DIRECTION_CHUNK * (self.cells + 1) ** 2 >= 2**31
+        out: NDArray[np.signedinteger[Any]] = ((coord + self.radius) * (1.0 / self.cell)).astype(
+            np.int64 if wide else np.int32)
+        return out
 
 
 def _plane_axes(dirs: F64, frame: F64) -> tuple[F64, F64]:
