@@ -484,14 +484,14 @@ class GridRays:
         (edges inclusive; the barycentric u test runs first and culls most pairs)."""
         tol = 1e-12
         v0, e1, e2 = self._v0[f], self._e1[f], self._e2[f]
-        p = _cross(d, e2)
+        p = cross_rows(d, e2)
         det = np.einsum("ij,ij->i", e1, p)
         inv = 1.0 / np.where(np.abs(det) > TINY, det, np.inf)
         s = o - v0
         u = np.einsum("ij,ij->i", s, p) * inv
         t = np.full(len(f), -1.0)
         keep = np.flatnonzero((u >= -tol) & (u <= 1.0 + tol) & (inv != 0.0))
-        q = _cross(s[keep], e1[keep])
+        q = cross_rows(s[keep], e1[keep])
         v = np.einsum("ij,ij->i", d[keep], q) * inv[keep]
         hit = (v >= -tol) & (u[keep] + v <= 1.0 + tol)
         t[keep[hit]] = np.einsum("ij,ij->i", e2[keep[hit]], q[hit]) * inv[keep[hit]]
@@ -526,8 +526,8 @@ class GridRays:
         return out
 
 
-def _cross(a: F64, b: F64) -> F64:
-    """Row-wise cross products of (k, 3) arrays."""
+def cross_rows(a: F64, b: F64) -> F64:
+    """Row-wise cross products of (k, 3) arrays (np.cross's values, without its overhead)."""
     out = np.empty_like(a)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]

@@ -45,7 +45,7 @@ from autoragdoll.pipeline.errors import (
     UnsupportedExtension,
     UnsupportedFormat,
 )
-from autoragdoll.pipeline.geometry import is_watertight
+from autoragdoll.pipeline.geometry import cross_rows, is_watertight
 from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
 from autoragdoll.pipeline.results import Mesh, frozen_array
 
@@ -627,7 +627,7 @@ def _merge_by_position(
 def _face_cross(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:
     """(m, 3) edge cross products: face normal times twice the face area."""
     tri = verts[faces]
-    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
 def _nondegenerate(

@@ -132,7 +132,7 @@ def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64]) -> None
             f"the mesh is flat: {share:.2g} of its length thick (at least "
             f"{geometry.FLAT_SHARE:g} is needed for a body with volume)", stage="projection")
     tri = verts[faces]
-    volume = abs(float(np.einsum("fk,fk->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum())) / 6
+    volume = abs(float(np.einsum("fk,fk->f", tri[:, 0], geometry.cross_rows(tri[:, 1], tri[:, 2])).sum())) / 6
     box = float(np.prod(np.ptp(used, axis=0)))
     if mesh.watertight and volume <= geometry.FLAT_SHARE * box * geometry.FLAT_SHARE:
         raise DegenerateMesh("the closed mesh encloses no volume", stage="projection")

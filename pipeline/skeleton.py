@@ -523,10 +523,10 @@ def _pull_inside(surface: RigSurface, positions: F64, axis_points: F64) -> F64:
     their nearest surface point (a smoothed axis can cut a corner of a thin limb); a joint
     still outside (a concave spot) goes to the nearest inside point of the curve skeleton."""
     rig = surface.mesh
-    if surface.empty or not is_watertight(len(rig.vertices), np.asarray(rig.faces, np.int64)):
+    if surface.empty:
         return positions
-    out = ~surface.contains(positions)
-    if not out.any():
+    out = ~surface.contains(positions)  # cheap: the closedness check only when a joint is out
+    if not out.any() or not is_watertight(len(rig.vertices), np.asarray(rig.faces, np.int64)):
         return positions
     fixed = positions.copy()
     closest, _, tri = closest_point(rig, positions[out])

@@ -47,6 +47,7 @@ from autoragdoll.pipeline.geometry import (
     RAY_EPS_REL,
     TINY,
     RigSurface,
+    cross_rows,
     model_size,
     segment_params,
     submesh,
@@ -205,7 +206,7 @@ def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
     n = len(verts)
     tri = verts[faces]
     # |e1 x e2| is twice the face area at every corner
-    double_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    double_area = np.linalg.norm(cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     safe = np.where(double_area > 0.0, double_area, 1.0)
     cot = np.zeros((len(faces), 3), dtype=np.float64)
     for c in range(3):

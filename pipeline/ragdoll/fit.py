@@ -103,7 +103,7 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
     tri = verts[faces]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = np.linalg.norm(geometry.cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     if len(faces) == 0 or float(area.sum()) <= EPS:
         return verts[rigged], owner[rigged]
     # Its own draw order (faces by rng.choice, then barycentrics): the fitted bodies, and the
