@@ -38,6 +38,9 @@ TAIL_SHARES = (0.1, 0.5)  # tail and tail_mid along the pelvis -> tail tip path
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
 FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
 KNEE_SHARE = 0.5
+UPPER_DEPTH = 0.3  # upper joints this many body radii below the body joint they hang from
+THIGH_SHARE = 0.5  # the leg's place along the body is measured above this share of its height
+LEG_SIDE_SHARE = 0.6  # the leg's lateral line is measured below this share of its hip height
 LEGS = ("front_left", "front_right", "hind_left", "hind_right")
 ENDS = frozenset({"head_end", "tail_end", *(f"{leg}_end" for leg in LEGS)})
 
@@ -155,7 +158,7 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
             if f"{leg}_upper" in pos:  # both feet on one side: name the second the other
                 leg = f"{where}_{'right' if side == 'left' else 'left'}"
             lp = limb_path(g, curve, base_node, foot)
-            for k, p in _place_leg(lp, up, ground).items():
+            for k, p in _place_leg(lp, up, ground, pos[base], left).items():
                 pos[f"{leg}_{k}"] = p
             parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
                            f"{leg}_foot": f"{leg}_lower", f"{leg}_end": f"{leg}_foot"})
@@ -181,16 +184,33 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
     )
 
 
-def _place_leg(leg: LimbPath, up: F64, ground: float) -> dict[str, F64]:
-    """Upper (hip or shoulder: where the leg leaves the body), lower and foot joints and the
-    tip of a leg path running body -> foot."""
+def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64) -> dict[str, F64]:
+    """Upper (hip or shoulder), lower and foot joints and the tip of a leg path running
+    body -> foot. The upper joint is the leg's root inside the body: ``UPPER_DEPTH`` body
+    radii (the axis radius where the leg joins) below the body joint it hangs from (never
+    below where the leg leaves the body), on the leg's own line: the median lateral offset
+    of its lower part (so that two legs seen one behind the other get one each) and the
+    median offset along the body of its upper part (the junction can sit off the leg)."""
     limb = leg.after_root()
     top = float(leg.points[0] @ up)
     r0 = float(leg.radius[0]) if len(leg.radius) else 0.0
-    upper = point_at_height(limb, top - 0.5 * r0, up) if r0 > 0 else limb.points[0]
-    s0 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - upper, axis=1)))])
+    start = point_at_height(limb, top - 0.5 * r0, up) if r0 > 0 else limb.points[0]
+    h = limb.points @ up
+    start_h = float(start @ up)
+    low = (h <= ground + LEG_SIDE_SHARE * (start_h - ground)) & (h >= ground)
+    lateral = float(np.median((limb.points[low] - base) @ left)) if low.any() else 0.0
+    ahead = np.cross(left, up)
+    high = (h <= start_h) & (h >= ground + THIGH_SHARE * (start_h - ground))
+    along = float(np.median((limb.points[high] - base) @ ahead)) if high.any() else 0.0
+    base_h = float(base @ up)
+    upper = start + max(base_h - UPPER_DEPTH * r0 - start_h, 0.0) * up
+    upper = upper + (lateral - float((upper - base) @ left)) * left
+    upper = upper + (along - float((upper - base) @ ahead)) * ahead
     upper_h = float(upper @ up)
+    s0 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - start, axis=1)))])
     foot = point_at_height(limb, ground + FOOT_SHARE * (upper_h - ground), up)
     s1 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - foot, axis=1)))])
     lower = middle(limb, s0, s1, KNEE_SHARE) if s1 > s0 else limb.at(0.5 * float(limb.arc[-1]))
-    return {"upper": upper, "lower": lower, "foot": foot, "end": limb.points[-1]}
+    end = limb.points[-1]
+    end = end + float((foot - end) @ left) * left  # a hidden leg's tip node is its twin's
+    return {"upper": upper, "lower": lower, "foot": foot, "end": end}

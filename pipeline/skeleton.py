@@ -10,10 +10,11 @@ joint (smallest length-weighted eccentricity), as in Wade and Parent 2002.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import networkx as nx
 import numpy as np
+from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline import biped_template, bone_names, classification, quadruped_template
 from autoragdoll.pipeline.errors import DegenerateSkeleton
@@ -37,6 +38,11 @@ GROUND_SHARE = 0.15  # leaves this low (share of the height) end legs
 MIN_BONE = 1.0  # middle joints at least this many median radii apart along the axis
 BLOB = 3.0  # a branch shorter than this many radii (a head, a bump) gets no middle joint
 MIDDLE = (1.0 / 3.0, 2.0 / 3.0)  # where that middle joint may go, by arc length
+NARROWING = 0.1  # a waist this much thinner than the limb on both sides of it is a joint
+TIP_CAP = 1.5  # a free end's cap: this many local radii before the tip
+STRAIGHT = 0.25  # the stretch behind a cap is straight within this many local radii
+RIM = 1.5  # ...and its cap strays at most this many local radii off the line (a rim corner)
+TIP_BACK = 3.0  # a free end's direction is measured this many local radii back from its cap
 CHUNK = 32_768
 # Vertex-to-bone distances are compared rounded to this many digits of the mesh's size, so
 # that a vertex as near to two bones binds to the same one at any scale.
@@ -45,6 +51,9 @@ TIE_DIGITS = 9
 # cycle of parts lying in front of each other (a hand over a hip) lifts to ends apart in depth.
 LOOP_CLOSE_SHARE = 0.02
 HEAD_BONES = frozenset({"head", "headEnd", "head_end"})  # template head joints (both kinds)
+HAND_BONES = frozenset({"leftHand", "rightHand", "leftHandEnd", "rightHandEnd"})
+SPUR = 1.5  # a side growth reaching less than this many body radii from its junction is none
+PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
 
 
@@ -64,6 +73,9 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
 
     ``surface`` is the run's shared ray index over the rigged faces (built when absent).
     """
+    fixed = {int(n) for pair in axis.loops for n in pair}
+    fixed |= {int(new) for new, old in curve.node_copies if int(old) in fixed}
+    curve = straighten_tips(curve, keep=frozenset(fixed))
     joints = _place_joints(curve, np.deg2rad(options.bend_angle_deg))
     if len(joints.positions) < 2:
         raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
@@ -74,7 +86,7 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     up = np.asarray(mesh.up, np.float64)
     template_roles: dict[int, str] = {}
     if template is not None:
-        joints, template_roles = _with_template(template, joints)
+        joints, template_roles = _with_template(template, joints, curve)
         roles = {0: "pelvis"}
         root = 0
     else:
@@ -119,7 +131,8 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
 # ----------------------------------------------------------------------------- templates
 
 
-def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joints, dict[int, str]]:
+def _with_template(tpl: biped_template.Template, generic: _Joints,
+                   curve: CurveSkeleton) -> tuple[_Joints, dict[int, str]]:
     """Template joints (first, the hips at 0) plus the generic joints of every curve branch
     the template does not claim, hung from the nearest template joint; and joint -> role.
     Branches growing from the head (ears, horns, hair, antennae) add no joints: the head is
@@ -139,11 +152,11 @@ def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joi
             positions.append(generic.positions[j])
         return new_of[j]
 
-    on_head = _head_growths(tpl, generic, claimed_joint)
+    on_head = _head_growths(tpl, generic, claimed_joint, curve)
     branch_joints: list[list[int]] = []
     for b, chain in enumerate(generic.branch_joints):
         if b in tpl.branch_chain or b in on_head:
-            branch_joints.append(list(tpl.chains[tpl.branch_chain.get(b, "head")]))
+            branch_joints.append(list(tpl.chains[tpl.branch_chain.get(b) or on_head[b]]))
             continue
         if chain[0] in claimed_joint and chain[-1] in claimed_joint:
             branch_joints.append([])  # a parallel copy of a claimed branch
@@ -156,10 +169,21 @@ def _with_template(tpl: biped_template.Template, generic: _Joints) -> tuple[_Joi
     return _Joints(np.array(positions, np.float64), edges, branch_joints, node_joint), roles
 
 
-def _head_growths(tpl: biped_template.Template, generic: _Joints,
-                  claimed: set[int]) -> set[int]:
-    """Unclaimed curve branches whose connected group attaches to the head's joints."""
+def _head_growths(tpl: biped_template.Template, generic: _Joints, claimed: set[int],
+                  curve: CurveSkeleton) -> dict[int, str]:
+    """Unclaimed curve branches whose connected group attaches to the head's joints, reaches
+    less than ``SPUR`` times the body's radius from where it joins (outline noise, the
+    corners of a square part, a seam between rigid parts), or lies for the ``PARALLEL``
+    share of its length inside the template's limbs (a copy running along one); each
+    with the template chain its vertices bind to. Side growths of the hands (fingers) stay."""
     head = {i for i, b in enumerate(tpl.bones) if b in HEAD_BONES}
+    hands = {i for i, b in enumerate(tpl.bones) if b in HAND_BONES}
+    child = np.flatnonzero(tpl.parents >= 0)
+    seg_a, seg_b = tpl.positions[tpl.parents[child]], tpl.positions[child]
+    mine = sorted(tpl.branch_chain)
+    if mine:
+        body = cKDTree(np.vstack([np.asarray(curve.branches[b], np.float64) for b in mine]))
+        body_r = np.concatenate([np.asarray(curve.branch_radius[b], np.float64) for b in mine])
     free = [b for b, ch in enumerate(generic.branch_joints) if b not in tpl.branch_chain]
     g = nx.Graph()
     for b in free:
@@ -167,14 +191,49 @@ def _head_growths(tpl: biped_template.Template, generic: _Joints,
         g.add_node(("b", b))
         for j in (ch[0], ch[-1]):
             g.add_edge(("b", b), ("c", j) if j in claimed else ("j", j))
-    out: set[int] = set()
+    out: dict[int, str] = {}
     for comp in nx.connected_components(g):
         touch = [j for kind, j in comp if kind == "c"]
         near = {int(np.argmin(np.linalg.norm(tpl.positions - generic.positions[j], axis=1)))
                 for j in touch}
+        group = [b for kind, b in comp if kind == "b"]
         if near and near <= head:
-            out |= {b for kind, b in comp if kind == "b"}
+            out.update(dict.fromkeys(group, "head"))
+            continue
+        if not touch or len(child) == 0 or not mine or near & hands:
+            continue  # fingers are short against the palm's width, and are kept
+        # each growth on its own: branches linked through joints the template does not claim
+        own = nx.Graph()
+        own.add_nodes_from(group)
+        ends = {b: {generic.branch_joints[b][0], generic.branch_joints[b][-1]} for b in group}
+        own.add_edges_from((a, b) for a in group for b in group
+                           if a < b and (ends[a] & ends[b]) - claimed)
+        for part in nx.connected_components(own):
+            sub = sorted(part)
+            at = sorted({j for b in sub for j in ends[b] if j in claimed})
+            if not at:
+                continue
+            attach = max(_end_radius(curve, b, generic, set(at)) for b in sub)
+            pts = np.vstack([np.asarray(curve.branches[b], np.float64) for b in sub])
+            reach = np.linalg.norm(pts[:, None] - generic.positions[at][None], axis=2)
+            depth, near_i = body.query(pts)
+            inside = float(np.mean(depth < body_r[near_i]))
+            if float(reach.min(axis=1).max()) < SPUR * attach or inside >= PARALLEL:
+                dist = segment_distance(pts, seg_a, seg_b)
+                nearest = child[np.argmin(np.median(dist, axis=0))]
+                chain = next(c for c, js in tpl.chains.items() if int(nearest) in js[1:])
+                out.update(dict.fromkeys(sub, chain))
     return out
+
+
+def _end_radius(curve: CurveSkeleton, b: int, generic: _Joints, touch: set[int]) -> float:
+    """The curve's radius at the ends of branch ``b`` that join the template (0 if none)."""
+    chain = generic.branch_joints[b]
+    rad = np.asarray(curve.branch_radius[b], np.float64)
+    if len(rad) == 0:
+        return 0.0
+    ends = [float(r) for j, r in ((chain[0], rad[0]), (chain[-1], rad[-1])) if j in touch]
+    return max(ends, default=0.0)
 
 
 def _template_names(order: list[int], names: list[str], roles: dict[int, str],
@@ -212,6 +271,52 @@ def _loop_joints(axis: ChordalAxis, curve: CurveSkeleton, node_joint: dict[int, 
 
 
 # ----------------------------------------------------------------------------- joints
+
+
+def straighten_tips(curve: CurveSkeleton, keep: frozenset[int] = frozenset()) -> CurveSkeleton:
+    """The curve with each free end's cap on its limb's line (except the ends in ``keep``:
+    a cut loop's ends and their copies, whose places say where the loop closes).
+
+    Where a limb ends in a flat or square cap, the chordal axis runs off into a corner of
+    the outline, and lifting carries that corner into depth: the tip joint lands on the rim
+    and the turn reads as a bend. The cap is the last ``TIP_CAP`` local radii before the
+    tip (the local radius being the largest within two median radii of it); its points are
+    projected onto the line through the limb's axis just before the cap, measured over
+    ``TIP_BACK`` radii, where that stretch is straight (within ``STRAIGHT`` radii) and the
+    cap strays at most ``RIM`` radii from the line (a rim corner, not a hook)."""
+    degree = np.bincount(curve.branch_nodes.ravel(), minlength=len(curve.nodes))
+    nodes = np.array(curve.nodes, np.float64)
+    branches = list(curve.branches)
+    for b, (a, z) in enumerate(curve.branch_nodes.tolist()):
+        for end, flip in ((z, False), (a, True)):
+            if degree[end] != 1 or end in keep:
+                continue
+            pts = np.array(branches[b], np.float64)[::-1] if flip else np.array(branches[b])
+            rad = np.asarray(curve.branch_radius[b], np.float64)
+            rad = rad[::-1] if flip else rad
+            if len(pts) < 4 or len(rad) != len(pts):
+                continue
+            s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            to_tip = s[-1] - s
+            local = float(rad[to_tip <= 2.0 * float(np.median(rad))].max())
+            cap = min(TIP_CAP * local, 0.5 * float(s[-1]))
+            k = int(np.flatnonzero(to_tip >= cap)[-1])
+            back = np.flatnonzero(to_tip >= cap + TIP_BACK * local)
+            k2 = int(back[-1]) if len(back) else 0
+            d = pts[k] - pts[k2]
+            n = float(np.linalg.norm(d))
+            if k2 >= k or n < 1e-12 or k >= len(pts) - 1:
+                continue
+            d /= n
+            rel = pts[k2:] - pts[k]
+            off = np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
+            if off[:k - k2].max() > STRAIGHT * local or off.max() > RIM * local:
+                continue  # the limb bends before its cap (a foot, a hand), or truly turns
+            pts[k + 1:] = pts[k] + np.outer((pts[k + 1:] - pts[k]) @ d, d)
+            nodes[end] = pts[-1]
+            branches[b] = pts[::-1] if flip else pts
+    return replace(curve, nodes=frozen_array(nodes, np.float64),
+                   branches=tuple(frozen_array(p, np.float64) for p in branches))
 
 
 def _place_joints(curve: CurveSkeleton, angle: float) -> _Joints:
@@ -326,8 +431,15 @@ def _add_limb_middle(pts: F64, radius: F64, inner: list[int]) -> list[int]:
     window = np.flatnonzero((s >= lo) & (s <= hi))
     if len(window) == 0:
         return inner
-    k = int(window[np.argmin(radius[window])]) if len(radius) == len(pts) else int(window[0])
-    return [*inner, k]
+    mid = int(window[np.argmin(np.abs(s[window] - 0.5 * length))])
+    if len(radius) != len(pts):
+        return [*inner, mid]
+    r = radius[window]
+    k = int(np.argmin(r))
+    # A narrowing is a landmark only where the limb thickens again on both sides of it; on
+    # a limb of even or steadily tapering width the middle is the joint.
+    dip = min(float(r[:k + 1].max()), float(r[k:].max())) - float(r[k])
+    return [*inner, int(window[k]) if dip >= NARROWING * float(r[k]) else mid]
 
 
 # ----------------------------------------------------------------------------- tree

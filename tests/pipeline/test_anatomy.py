@@ -172,3 +172,49 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
     doc = json.loads(res.artifacts["skeleton.json"])
     assert doc["quadruped"] == q and doc["classification"] == "quadruped"
     assert "humanoid" not in doc
+
+
+def test_quadruped_legs_seen_one_behind_the_other_get_their_own_roots() -> None:
+    """The side view hides each far leg behind its twin: every leg's upper joint still sits
+    on that leg's own line (the sample's hips and shoulders: 0.45 m ahead of or behind the
+    middle, 0.17 m either side, 0.85 m up)."""
+    skel = _run("quadruped").skeleton
+    pos = {role: skel.positions[skel.names.index(name)] for role, name in skel.quadruped.items()}
+    for where in ("front", "hind"):
+        lat = []
+        for side in ("left", "right"):
+            upper, foot = pos[f"{where}_{side}_upper"], pos[f"{where}_{side}_foot"]
+            assert abs(upper[2] - np.sign(foot[2]) * 0.17) < 0.05
+            assert abs(upper[1] - 0.85) < 0.1
+            assert abs(upper[0] - (0.45 if where == "front" else -0.45)) < 0.05
+            lat.append(upper[2])
+        assert abs(lat[0] - lat[1]) > 0.25
+
+
+def _with_side_growth(tip_x: float) -> PipelineResult:
+    """The T-posed sample with a capsule (radius 4.5 cm) out of its torso's side at 1.15 m,
+    ending at ``tip_x`` (the torso's side is at about 0.23 m)."""
+    import manifold3d
+
+    base = samples.humanoid()
+    body = manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32)))
+    growth = samples._capsule((0.15, 1.15, 0.0), (tip_x, 1.15, 0.0), 0.045, 24)
+    s = samples.Sample(samples._to_trimesh([body, growth], 24), base.joints, base.parents,
+                       "humanoid")
+    return run_pipeline(samples.to_mesh(s), PipelineOptions())
+
+
+@pytest.mark.parametrize(("tip_x", "extra"), [(0.33, False), (0.7, True)])
+def test_a_short_growth_on_the_torso_is_no_limb_a_long_one_is(tip_x: float, extra: bool) -> None:
+    """A bump reaching less than half the torso's half width past its side adds no joints;
+    one reaching two half widths past it keeps a chain of its own."""
+    skel = _with_side_growth(tip_x).skeleton
+    assert skel.classification == "biped"
+    tips = {"head_end", "toes_end_l", "toes_end_r", "hand_end_l", "hand_end_r"}
+    others = [skel.positions[i] for i, n in enumerate(skel.names)
+              if n not in set(skel.humanoid.values()) | tips]
+    assert bool(others) == extra
+    if extra:
+        assert max(p[0] for p in others) > 0.5

@@ -185,3 +185,35 @@ def test_unit_scale_turns_centimetres_into_the_metre_result() -> None:
                        force="mesh")
     assert np.ptp(glb.vertices, axis=0).max() == pytest.approx(np.ptp(base.mesh.vertices, axis=0).max(),
                                                                rel=1e-4)
+
+
+def _cylinder_mesh(radius: float, length: float) -> Mesh:
+    import manifold3d
+
+    m = manifold3d.Manifold.cylinder(length, radius, radius, 48).translate((0.0, 0.0, -length / 2))
+    mm = m.to_mesh()
+    tm = trimesh.Trimesh(np.asarray(mm.vert_properties)[:, :3], np.asarray(mm.tri_verts))
+    tm.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1.0, 0.0, 0.0]))
+    tm.apply_transform(trimesh.transformations.rotation_matrix(0.4, [0.0, 1.0, 0.0]))
+    n = len(tm.vertices)
+    return Mesh(vertices=frozen_array(tm.vertices, np.float64),
+                faces=frozen_array(tm.faces, np.int64),
+                normals=frozen_array(tm.vertex_normals, np.float64), uv=None, color=None,
+                component=frozen_array(np.zeros(n), np.int64),
+                rig_mask=frozen_array(np.ones(n), np.bool_),
+                up=frozen_array([0.0, 1.0, 0.0], np.float64), source_format="sample",
+                watertight=bool(tm.is_watertight))
+
+
+def test_flat_ended_cylinder_is_a_straight_chain_with_its_joint_in_the_middle() -> None:
+    """A straight, flat-capped, upright cylinder (radius 1, length 9): the outline's square
+    corners must not pull the tips off the axis or read as bends, and with no narrowing the
+    middle joint is at the middle."""
+    res = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions())
+    pos = res.skeleton.positions
+    off_axis = np.linalg.norm(pos[:, [0, 2]], axis=1)
+    assert off_axis.max() < 0.15
+    heights = np.sort(pos[:, 1])
+    assert len(pos) == 3
+    assert abs(heights[1]) < 0.45
+    assert heights[0] < -4.0 and heights[2] > 4.0
