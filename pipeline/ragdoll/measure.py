@@ -41,7 +41,7 @@ def coverage(mesh: Mesh, doll: Ragdoll, *, grow: float = COVERAGE_GROW) -> float
     if len(verts) == 0:
         return 1.0
     inside = np.zeros(len(verts), bool)
-    tree = cKDTree(verts)
+    tree = cKDTree(verts, balanced_tree=False, compact_nodes=False)  # faster to build; same balls
     for body in doll.bodies:
         reach = (1.0 + grow) * support_radius(body)
         idx = np.asarray(tree.query_ball_point(body.position, reach), np.int64)
