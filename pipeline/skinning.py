@@ -35,8 +35,6 @@ the root when the skeleton has no bone.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -53,9 +51,16 @@ from autoragdoll.pipeline.geometry import (
     submesh,
 )
 from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.results import F64, I64, BoolA, Mesh, Skeleton, SkinWeights, frozen_array
-
-Progress = Callable[[float], None]
+from autoragdoll.pipeline.results import (
+    F64,
+    I64,
+    BoolA,
+    Mesh,
+    Progress,
+    Skeleton,
+    SkinWeights,
+    frozen_array,
+)
 
 SLOTS = 4  # columns of SkinWeights.joints / .weights
 HEAT_C = 1.0  # Pinocchio's c in H_vv = c / d^2
