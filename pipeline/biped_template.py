@@ -42,6 +42,8 @@ LEG_REACH = 2.5  # vertices within this many leg radii (horizontally) belong to 
 TOES_MIN = 1.5  # a foot longer than this many leg radii ahead of the ankle has toes
 BALL_SHARE = 0.65  # the toe joint (ball) this far from the ankle to the toe tip
 TOE_LEVEL = 0.35  # toe joints at this share of the ankle's height above the ground
+PHALANGES = (0.45, 0.75)  # intermediate and distal joints, shares of a finger from its root
+PALM = 0.45  # the knuckles this share of the way from the wrist to the longest finger's tip
 MIN_ARM = 0.12  # an arm reaches at least this share of the height from the chest
 
 REQUIRED = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
@@ -56,12 +58,16 @@ STANDARD: dict[str, tuple[str, str | None]] = {
        for bone, (name, parent) in {
            "Shoulder": ("shoulder", None), "UpperArm": ("upper_arm", "Shoulder"),
            "LowerArm": ("forearm", "UpperArm"), "Hand": ("hand", "LowerArm"),
+           "MiddleProximal": ("middle_proximal", "Hand"),
+           "MiddleIntermediate": ("middle_intermediate", "MiddleProximal"),
+           "MiddleDistal": ("middle_distal", "MiddleIntermediate"),
            "HandEnd": ("hand_end", "Hand"), "UpperLeg": ("thigh", None),
            "LowerLeg": ("shin", "UpperLeg"), "Foot": ("foot", "LowerLeg"),
            "Toes": ("toes", "Foot"), "ToesEnd": ("toes_end", "Toes"),
            "FootEnd": ("foot_end", "Foot")}.items()},
 }
 END_BONES = frozenset(b for b in STANDARD if b.endswith("End"))
+FINGER = ("MiddleProximal", "MiddleIntermediate", "MiddleDistal")
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,7 +166,8 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     evidence["left_axis"] = left
     return _assemble(spine, head, [legs[i] for i in order_legs],
                      [placed[i] for i in order_legs], [arms[i] for i in order_arms],
-                     forward, up, height, ground, verts, evidence)
+                     forward, up, height, ground, verts, evidence,
+                     frozenset(int(n) for n in g.nodes if g.degree(n) >= 3))
 
 
 # ----------------------------------------------------------------------------- curve paths
@@ -332,9 +339,15 @@ def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
     return path.at(s0 + share * span)
 
 
-def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64) -> dict[str, F64]:
+def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64,
+              junctions: frozenset[int] = frozenset()) -> dict[str, F64]:
     """Shoulder, upper arm, elbow, wrist and hand tip of one arm (``arm`` runs chest -> tip):
-    the upper arm where the arm's axis leaves the torso's half width, else at its root."""
+    the upper arm where the arm's axis leaves the torso's half width, else at its root. When
+    the hand's fingers are apart in the mesh (the axis forks past the wrist, at a node in
+    ``junctions``, past the elbow), the longest finger, which the arm's axis runs out along,
+    gets the middle finger's chain: proximal where it leaves the palm (the fork, or ``PALM``
+    of the way from the wrist to the tip when the fork is the thumb's at the wrist), then
+    intermediate and distal at the phalanges' shares of its length (:data:`PHALANGES`)."""
     limb = arm.after_root()
     out = np.linalg.norm(horizontal(arm.points - chest, up), axis=1) >= half_width
     first = int(np.argmax(out)) if out.any() else -1
@@ -353,8 +366,22 @@ def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64) -> dict[st
     wrist = limb.at(s_wrist)
     elbow = middle(limb, 0.0, s_wrist, ELBOW_SHARE)
     shoulder = chest + SHOULDER_SHARE * (upper - chest)
-    return {"Shoulder": shoulder, "UpperArm": upper, "LowerArm": elbow, "Hand": wrist,
-            "HandEnd": limb.points[-1]}
+    out = {"Shoulder": shoulder, "UpperArm": upper, "LowerArm": elbow, "Hand": wrist,
+           "HandEnd": limb.points[-1]}
+    w = int(np.argmin(np.linalg.norm(arm.points - wrist, axis=1)))
+    e = int(np.argmin(np.linalg.norm(arm.points - elbow, axis=1)))
+    forks = [k for n, k in zip(arm.nodes, arm.node_index, strict=True)
+             if n in junctions and e < k < len(arm.points) - 2]
+    if forks:
+        root = forks[0]
+        if root <= w:  # the thumb parts at the wrist: the finger starts past the palm
+            s_root = float(arm.arc[w]) + PALM * float(arm.arc[-1] - arm.arc[w])
+            root = min(int(np.searchsorted(arm.arc, s_root)), len(arm.points) - 2)
+        finger = LimbPath(arm.points[root:], arm.radius[root:], arm.branches, arm.nodes, [0])
+        f_len = float(finger.arc[-1])
+        out.update(MiddleProximal=finger.points[0], MiddleIntermediate=finger.at(PHALANGES[0] * f_len),
+                   MiddleDistal=finger.at(PHALANGES[1] * f_len))
+    return out
 
 
 # ----------------------------------------------------------------------------- facing
@@ -398,7 +425,8 @@ def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts:
 
 def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: list[_Leg],
               arms: list[LimbPath], forward: F64, up: F64, height: float, ground: float,
-              verts: F64, evidence: dict[str, Any]) -> Template:
+              verts: F64, evidence: dict[str, Any],
+              junctions: frozenset[int] = frozenset()) -> Template:
     """Template joints in parent-first order, with the branches each limb claims."""
     pos: dict[str, F64] = {}
     length = float(spine.arc[-1])
@@ -412,7 +440,7 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
     half_width = float(np.max(spine.radius[(spine.arc >= TORSO_WIDTH[0] * length)
                                               & (spine.arc <= TORSO_WIDTH[1] * length)]))
     for side, arm in zip(("left", "right"), arms, strict=True):
-        for bone, p in _place_arm(arm, pos["chest"], half_width, up).items():
+        for bone, p in _place_arm(arm, pos["chest"], half_width, up, junctions).items():
             pos[side + bone] = p
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     for side, lg in zip(("left", "right"), placed, strict=True):
@@ -427,11 +455,12 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
             pos[side + "FootEnd"] = end
     bones = [b for b in STANDARD if b in pos]
     index = {b: i for i, b in enumerate(bones)}
-    parents = np.array([-1 if b == "hips" else index[_parent(b)] for b in bones], np.int64)
+    parents = np.array([-1 if b == "hips" else index[_parent(b, pos)] for b in bones], np.int64)
     chains = {
         "spine": ["hips", "spine", "chest", "neck"], "head": ["neck", "head", "headEnd"],
         **{f"{s}_arm": ["chest", f"{s}Shoulder", f"{s}UpperArm", f"{s}LowerArm", f"{s}Hand",
-                        f"{s}HandEnd"] for s in ("left", "right")},
+                        *(f"{s}{f}" for f in FINGER if f"{s}{f}" in pos), f"{s}HandEnd"]
+           for s in ("left", "right")},
         **{f"{s}_leg": ["hips", f"{s}UpperLeg", f"{s}LowerLeg", f"{s}Foot",
                         *((f"{s}Toes", f"{s}ToesEnd") if f"{s}Toes" in pos else
                           (f"{s}FootEnd",))] for s in ("left", "right")},
@@ -452,7 +481,9 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
     )
 
 
-def _parent(bone: str) -> str:
+def _parent(bone: str, pos: dict[str, F64]) -> str:
+    if bone.endswith("HandEnd") and bone.replace("HandEnd", "MiddleDistal") in pos:
+        return bone.replace("HandEnd", "MiddleDistal")
     parent = STANDARD[bone][1]
     if parent is not None:
         return parent

@@ -15,11 +15,15 @@ MIXAMO_PREFIX = "mixamorig:"
 
 _SIDES = (("left", "Left", "l"), ("right", "Right", "r"))
 _MIXAMO_LIMBS = {"Shoulder": "Shoulder", "UpperArm": "Arm", "LowerArm": "ForeArm",
-                 "Hand": "Hand", "HandEnd": "Hand_End", "UpperLeg": "UpLeg",
+                 "Hand": "Hand", "MiddleProximal": "HandMiddle1",
+                 "MiddleIntermediate": "HandMiddle2", "MiddleDistal": "HandMiddle3",
+                 "HandEnd": "Hand_End", "UpperLeg": "UpLeg",
                  "LowerLeg": "Leg", "Foot": "Foot", "Toes": "ToeBase", "ToesEnd": "Toe_End",
                  "FootEnd": "Foot_End"}
 _UNREAL_LIMBS = {"Shoulder": "clavicle", "UpperArm": "upperarm", "LowerArm": "lowerarm",
-                 "Hand": "hand", "HandEnd": "hand_end", "UpperLeg": "thigh",
+                 "Hand": "hand", "MiddleProximal": "middle_01",
+                 "MiddleIntermediate": "middle_02", "MiddleDistal": "middle_03",
+                 "HandEnd": "hand_end", "UpperLeg": "thigh",
                  "LowerLeg": "calf", "Foot": "foot", "Toes": "ball", "ToesEnd": "ball_end",
                  "FootEnd": "foot_end"}
 MIXAMO: dict[str, str] = {

@@ -51,7 +51,8 @@ TIE_DIGITS = 9
 # cycle of parts lying in front of each other (a hand over a hip) lifts to ends apart in depth.
 LOOP_CLOSE_SHARE = 0.02
 HEAD_BONES = frozenset({"head", "headEnd", "head_end"})  # template head joints (both kinds)
-HAND_BONES = frozenset({"leftHand", "rightHand", "leftHandEnd", "rightHandEnd"})
+HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
+                       ("Hand", "HandEnd", *biped_template.FINGER))
 SPUR = 1.5  # a side growth reaching less than this many body radii from its junction is none
 PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
@@ -136,7 +137,9 @@ def _with_template(tpl: biped_template.Template, generic: _Joints,
     """Template joints (first, the hips at 0) plus the generic joints of every curve branch
     the template does not claim, hung from the nearest template joint; and joint -> role.
     Branches growing from the head (ears, horns, hair, antennae) add no joints: the head is
-    one rigid bone, and their vertices bind to the head's chain."""
+    one rigid bone, and their vertices bind to the head's chain. A finger apart from the
+    others (a branch from a hand joint to a free tip) gets intermediate and distal joints at
+    the phalanges' shares of its length in place of its bends."""
     k = len(tpl.bones)
     positions: list[F64] = list(tpl.positions)
     edges = [(int(p), i) for i, p in enumerate(tpl.parents.tolist()) if p >= 0]
@@ -153,6 +156,7 @@ def _with_template(tpl: biped_template.Template, generic: _Joints,
         return new_of[j]
 
     on_head = _head_growths(tpl, generic, claimed_joint, curve)
+    digits = _digits(tpl, generic, claimed_joint, curve)
     branch_joints: list[list[int]] = []
     for b, chain in enumerate(generic.branch_joints):
         if b in tpl.branch_chain or b in on_head:
@@ -162,6 +166,8 @@ def _with_template(tpl: biped_template.Template, generic: _Joints,
             branch_joints.append([])  # a parallel copy of a claimed branch
             continue
         new = [mapped(j) for j in chain]
+        if b in digits:
+            new = _phalanges(b, digits[b], new, curve, positions)
         edges += [(a, z) for a, z in zip(new[:-1], new[1:], strict=True) if a != z]
         branch_joints.append(new)
     node_joint = {n: new_of[j] for n, j in generic.node_joint.items() if j in new_of}
@@ -224,6 +230,44 @@ def _head_growths(tpl: biped_template.Template, generic: _Joints, claimed: set[i
                 chain = next(c for c, js in tpl.chains.items() if int(nearest) in js[1:])
                 out.update(dict.fromkeys(sub, chain))
     return out
+
+
+def _digits(tpl: biped_template.Template, generic: _Joints, claimed: set[int],
+            curve: CurveSkeleton) -> dict[int, bool]:
+    """Unclaimed branches from a hand joint to a free tip (fingers), each with whether its
+    tip is the branch's first end."""
+    hands = {i for i, b in enumerate(tpl.bones) if b in HAND_BONES}
+    if not hands:
+        return {}
+    degree = np.bincount(curve.branch_nodes.ravel(), minlength=len(curve.nodes))
+    out: dict[int, bool] = {}
+    for b, chain in enumerate(generic.branch_joints):
+        if b in tpl.branch_chain or len(chain) < 2:
+            continue
+        a, z = (int(n) for n in curve.branch_nodes[b])
+        for root, tip, flipped in ((chain[0], z, False), (chain[-1], a, True)):
+            if root in claimed and degree[tip] == 1:
+                near = int(np.argmin(np.linalg.norm(tpl.positions - generic.positions[root],
+                                                    axis=1)))
+                if near in hands:
+                    out[b] = flipped
+    return out
+
+
+def _phalanges(b: int, flipped: bool, chain: list[int], curve: CurveSkeleton,
+               positions: list[F64]) -> list[int]:
+    """A finger's chain: its root and tip joints with new intermediate and distal joints
+    (appended to ``positions``) at the phalanges' shares of the branch from the root."""
+    pts = np.asarray(curve.branches[b], np.float64)
+    if flipped:
+        pts, chain = pts[::-1], chain[::-1]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    middle = []
+    for share in biped_template.PHALANGES:
+        middle.append(len(positions))
+        positions.append(np.array([np.interp(share * arc[-1], arc, pts[:, d]) for d in range(3)]))
+    out = [chain[0], *middle, chain[-1]]
+    return out[::-1] if flipped else out
 
 
 def _end_radius(curve: CurveSkeleton, b: int, generic: _Joints, touch: set[int]) -> float:

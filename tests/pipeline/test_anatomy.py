@@ -218,3 +218,50 @@ def test_a_short_growth_on_the_torso_is_no_limb_a_long_one_is(tip_x: float, extr
     assert bool(others) == extra
     if extra:
         assert max(p[0] for p in others) > 0.5
+
+
+def _with_fingers() -> PipelineResult:
+    """The T-posed sample with three fingers (capsules, radius 1.4 cm) fanned out of each
+    hand's end (x = 0.80 m): the middle one 15 cm long, its neighbours 11 and 12 cm."""
+    import manifold3d
+
+    base = samples.humanoid()
+    parts = [manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32)))]
+    for sx in (1.0, -1.0):
+        for dy, length in ((-0.05, 0.11), (0.0, 0.15), (0.05, 0.12)):
+            parts.append(samples._capsule((sx * 0.80, 1.42, 0.0),
+                                          (sx * (0.80 + length), 1.42 + dy, 0.0), 0.014, 24))
+    s = samples.Sample(samples._to_trimesh(parts, 24), base.joints, base.parents, "humanoid")
+    return run_pipeline(samples.to_mesh(s), PipelineOptions())
+
+
+def test_separated_fingers_get_phalanx_chains_a_closed_hand_none() -> None:
+    """Fingers apart in the mesh: the longest gets the middle finger's proximal (where it
+    leaves the hand), intermediate and distal joints in order out to its tip (0.95 m), and
+    each other finger a chain of intermediate, distal and tip joints. The plain sample's
+    hands (one capsule each) get no finger joints."""
+    res = _with_fingers()
+    skel = res.skeleton
+    assert skel.classification == "biped"
+    index = {n: i for i, n in enumerate(skel.names)}
+    for side, sx in (("left", 1.0), ("right", -1.0)):
+        xs = [sx * _joint(res, f"{side}Middle{p}")[0]
+              for p in ("Proximal", "Intermediate", "Distal")]
+        assert 0.80 <= xs[0] < xs[1] < xs[2] < 0.95
+        assert all(abs(_joint(res, f"{side}Middle{p}")[1] - 1.42) < 0.02
+                   for p in ("Proximal", "Intermediate", "Distal"))
+        hand = {index[skel.humanoid[f"{side}{b}"]] for b in ("Hand", "MiddleProximal")}
+        others = [i for i in range(len(skel.names)) if int(skel.parents[i]) in hand
+                  and skel.names[i] not in skel.humanoid.values()]
+        assert others, "no other finger found"
+        for i in others:
+            chain = [i]
+            while (kids := np.flatnonzero(skel.parents == chain[-1])).size:
+                chain.append(int(kids[0]))
+            assert len(chain) == 3  # intermediate, distal, tip
+            assert all(sx * skel.positions[j][0] > 0.80 for j in chain)
+    assert skel.diagnostics["joints_inside"] == 1.0
+    plain = _run("humanoid").skeleton.humanoid
+    assert not any("Middle" in bone for bone in plain)
