@@ -61,7 +61,8 @@ def test_embedded_serve_runs_jobs_persistently(tmp_path: Path) -> None:
         os.killpg(second.proc.pid, signal.SIGKILL)  # API, worker and pool: all gone at once
         second.proc.wait(10)
 
-    third = _serve(tmp_path, data, "serve3", kwargs)
+    # the rerun needs no stage delay: nothing is timed against its stages
+    third = _serve(tmp_path, data, "serve3", {**kwargs, "test_stage_delay_s": 0.0})
     try:
         with httpx.Client(base_url=third.url, timeout=30) as http:
             job = wait_status(http, crash_id, FINAL, timeout=120)

@@ -7,6 +7,7 @@ serves again."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -33,6 +34,8 @@ from autoragdoll.service.problems import problem_type
 MESH = sample_bytes("humanoid", segments=8)
 RECOVERY_WITHIN_S = 60.0
 LEASE_S = 3.0
+# The restarted deployment only reruns the job: nothing is timed against its stages.
+RERUN_WITHOUT_DELAY = {"test_stage_delay_s": 0.0}
 
 
 def serve(tmp: Path, name: str, kwargs: dict[str, Any]) -> ApiServer:
@@ -94,7 +97,7 @@ def test_sigkill_of_serve_leaves_no_worker_and_the_job_reruns(tmp_path: Path) ->
     first.proc.wait(10)
     wait_for(lambda: not any(alive(p) for p in tree), 10,
              what=f"worker processes {sorted(tree)} to die with serve")
-    second = serve(tmp_path, "serve2", kwargs)
+    second = serve(tmp_path, "serve2", {**kwargs, **RERUN_WITHOUT_DELAY})
     try:
         with httpx.Client(base_url=second.url, timeout=30) as http:
             job = wait_status(http, job_id, FINAL, timeout=120)
@@ -113,7 +116,7 @@ def test_whole_tree_sigkill_in_redis_mode_recovers_within_a_minute(
             job_id = submit(http, MESH).json()["id"]
             running_mid_pipeline(http, job_id)
         kill_tree(first)  # API, worker, pool and pipeline: all at once
-        second = serve(tmp_path, "serve2", kwargs)
+        second = serve(tmp_path, "serve2", {**kwargs, **RERUN_WITHOUT_DELAY})
         restarted = time.monotonic()
         try:
             with httpx.Client(base_url=second.url, timeout=30) as http:
@@ -128,7 +131,15 @@ def test_whole_tree_sigkill_in_redis_mode_recovers_within_a_minute(
 
 
 TMPFS_BYTES = 24 * 1024 * 1024
-FULL_FOR_S = 10.0
+RUN_END_WITHIN_S = 60.0
+
+
+def run_ended(log: Path, job_id: str) -> bool:
+    """True once a Celery task that received ``job_id`` has returned (succeeded, raised or
+    retried: any trace line of its task id after "received")."""
+    text = log.read_text(errors="replace")
+    tasks = re.findall(r"Task autoragdoll\.run_job\[([0-9a-f-]+)\] received[^\n]*" + job_id, text)
+    return any(re.search(rf"Task autoragdoll\.run_job\[{t}\] (?!received)", text) for t in tasks)
 
 
 @pytest.fixture()
@@ -180,7 +191,8 @@ def test_full_disk_answers_507_and_recovers_when_space_returns(
             assert "Retry-After" in r.headers
             ready = http.get("/readyz")
             assert ready.status_code == 503 and ready.json()["checks"]["storage"] != "ok"
-            time.sleep(FULL_FOR_S)  # the caught job's run ends while the disk is full
+            wait_for(lambda: run_ended(tmp_path / "serve.log", caught), RUN_END_WITHIN_S,
+                     what="the caught job's run to end while the disk is full")
             assert http.get("/readyz").status_code == 503
             filler.unlink()
             wait_for(lambda: http.get("/readyz").status_code == 200, 60, what="/readyz 200")
