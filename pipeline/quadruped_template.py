@@ -34,7 +34,9 @@ from autoragdoll.pipeline.classification import CONTACT_APART, GROUND_ZONE
 from autoragdoll.pipeline.results import F64, CurveSkeleton, Mesh
 
 NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
-TAIL_SHARES = (0.1, 0.5)  # tail and tail_mid along the pelvis -> tail tip path
+# The tail joint at the tail's root (where its path leaves the body's radius around the
+# pelvis; at most this share of the path), tail_mid halfway from there to the tip.
+TAIL_SHARES = (0.3, 0.5)
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
 FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
 KNEE_SHARE = 0.5
@@ -145,7 +147,8 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
     if tail is not None:
         tp = limb_path(g, curve, hind_end, tail)
         tl = float(tp.arc[-1])
-        pos.update(tail=tp.at(TAIL_SHARES[0] * tl), tail_mid=tp.at(TAIL_SHARES[1] * tl),
+        s0 = _root_arc(tp, TAIL_SHARES[0] * tl)
+        pos.update(tail=tp.at(s0), tail_mid=tp.at(s0 + TAIL_SHARES[1] * (tl - s0)),
                    tail_end=tp.points[-1])
         parent.update(tail="pelvis", tail_mid="tail", tail_end="tail_mid")
         chains["tail"] = ["pelvis", "tail", "tail_mid", "tail_end"]
@@ -182,6 +185,14 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
                   "left_axis": left},
         standard=tuple(bones), ends=ENDS, kind="quadruped",
     )
+
+
+def _root_arc(path: LimbPath, limit: float) -> float:
+    """Arc length where ``path`` leaves the body: its first point farther from its start than
+    the axis radius there (at most ``limit``)."""
+    r0 = float(path.radius[0]) if len(path.radius) else 0.0
+    out = np.flatnonzero(np.linalg.norm(path.points - path.points[0], axis=1) > r0)
+    return min(float(path.arc[out[0]]) if len(out) else 0.0, limit)
 
 
 def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64) -> dict[str, F64]:
