@@ -31,7 +31,7 @@ from autoragdoll.service.queue import JobQueue
 ARTIFACTS = ["diagnostics.json", "preview.glb", "ragdoll.json", "ragdoll.xml", "rigged.glb", "skeleton.json",
              "timings.json"]
 MESH = sample_bytes("humanoid", segments=8)
-STAGE_DELAY_S = 0.4
+STAGE_DELAY_S = 0.2  # a kill at stage >= 1 or 3 still has seconds of pipeline left to hit
 ORPHAN_GRACE_S = 1.0
 
 
