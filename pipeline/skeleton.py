@@ -55,6 +55,7 @@ HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
                        ("Hand", "HandEnd", *biped_template.FINGER))
 SPUR = 1.5  # a side growth reaching less than this many body radii from its junction is none
 PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
+DIGIT_MAX = 1.5  # a finger is at most this many hand lengths long
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
 
 
@@ -234,15 +235,22 @@ def _head_growths(tpl: biped_template.Template, generic: _Joints, claimed: set[i
 
 def _digits(tpl: biped_template.Template, generic: _Joints, claimed: set[int],
             curve: CurveSkeleton) -> dict[int, bool]:
-    """Unclaimed branches from a hand joint to a free tip (fingers), each with whether its
-    tip is the branch's first end."""
+    """Unclaimed branches from a hand joint to a free tip no longer than ``DIGIT_MAX`` hands
+    (wrist to the longest finger's tip): fingers, each with whether its tip is the branch's
+    first end."""
     hands = {i for i, b in enumerate(tpl.bones) if b in HAND_BONES}
     if not hands:
         return {}
     degree = np.bincount(curve.branch_nodes.ravel(), minlength=len(curve.nodes))
+    index = {b: i for i, b in enumerate(tpl.bones)}
+    hand = max((float(np.linalg.norm(tpl.positions[index[f"{s}HandEnd"]]
+                                     - tpl.positions[index[f"{s}Hand"]]))
+                for s in ("left", "right") if f"{s}Hand" in index and f"{s}HandEnd" in index),
+               default=0.0)
     out: dict[int, bool] = {}
     for b, chain in enumerate(generic.branch_joints):
-        if b in tpl.branch_chain or len(chain) < 2:
+        length = float(np.linalg.norm(np.diff(curve.branches[b], axis=0), axis=1).sum())
+        if b in tpl.branch_chain or len(chain) < 2 or length > DIGIT_MAX * hand:
             continue
         a, z = (int(n) for n in curve.branch_nodes[b])
         for root, tip, flipped in ((chain[0], z, False), (chain[-1], a, True)):
