@@ -28,6 +28,7 @@ TEST_SECRET_KEY = "autoragdoll-test-secret"
 TEST_BUCKET = "autoragdoll-test"
 START_TIMEOUT_S = 60.0
 STOP_GRACE_S = 2.0
+ELECTION_TIMEOUT = "1s"  # weed's default 10s held a restarted store unavailable for ~13 s
 AWS_ENV = {"AWS_ACCESS_KEY_ID": TEST_ACCESS_KEY, "AWS_SECRET_ACCESS_KEY": TEST_SECRET_KEY,
            "AWS_DEFAULT_REGION": "us-east-1", "AWS_EC2_METADATA_DISABLED": "true"}
 _PORT_FLAGS = ("master.port", "master.port.grpc", "volume.port", "volume.port.grpc",
@@ -63,7 +64,9 @@ class SeaweedServer:
         ports = [f"-{name}={port}" for name, port in self.ports.items()]
         return [binary, "server", "-ip=127.0.0.1", "-ip.bind=127.0.0.1",
                 f"-dir={self.dir / 'data'}", "-s3", "-s3.port.iceberg=0", "-s3.port.lance=0",
-                "-master.volumeSizeLimitMB=64", "-volume.max=0", *ports]
+                "-master.volumeSizeLimitMB=64", "-volume.max=0",
+                # one master, no peers: a restart finds itself leader after 1 s, not 10+
+                f"-master.electionTimeout={ELECTION_TIMEOUT}", *ports]
 
     def start(self) -> SeaweedServer:
         log = (self.dir / "weed.log").open("ab")
