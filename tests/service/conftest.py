@@ -57,8 +57,8 @@ def deployment(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iter
         yield dep
     finally:
         dep.http.close()
-        api.stop()
-        worker.stop()
+        api.stop(graceful=False)
+        worker.stop(graceful=False)
         delete_prefix(redis_url, kwargs["key_prefix"])
 
 

@@ -283,8 +283,15 @@ class ApiServer:
         wait_for(up, READY_TIMEOUT_S, interval=0.1, what="API /healthz")
         return self
 
-    def stop(self) -> None:
+    def stop(self, *, graceful: bool = True) -> None:
+        """SIGTERM to the process group (graceful shutdown; ``serve`` also stops its worker
+        warm), or SIGKILL it at once when nothing it holds matters any more (a fixture's
+        teardown: its Redis prefix and data dir are discarded next)."""
         if self.proc and self.proc.poll() is None:
+            if not graceful:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+                return
             os.killpg(self.proc.pid, signal.SIGTERM)
             try:
                 self.proc.wait(40)

@@ -53,7 +53,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiServer]:
     try:
         yield srv
     finally:
-        srv.stop()
+        srv.stop(graceful=False)  # its data dir is discarded
 
 
 @pytest.fixture(scope="module")

@@ -171,8 +171,8 @@ def limited(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iterato
     try:
         yield {"api": api, "a": a, "b": b, "admin": admin, "settings": settings}
     finally:
-        api.stop()
-        worker.stop()
+        api.stop(graceful=False)
+        worker.stop(graceful=False)
         delete_prefix(redis_url, kwargs["key_prefix"])
 
 

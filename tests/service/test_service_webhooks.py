@@ -100,8 +100,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iterator[
     finally:
         http.close()
         receiver.server.shutdown()
-        api.stop()
-        worker.stop()
+        api.stop(graceful=False)
+        worker.stop(graceful=False)
         delete_prefix(redis_url, kwargs["key_prefix"])
 
 
