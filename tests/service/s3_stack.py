@@ -85,10 +85,15 @@ class SeaweedServer:
         except Exception:  # not up yet
             return False
 
-    def stop(self) -> None:
+    def stop(self, *, graceful: bool = True) -> None:
         """SIGTERM, then SIGKILL after a short grace (weed takes ~20 s to stop on SIGTERM;
-        its writes are already on disk, so the restart finds every object)."""
+        its writes are already on disk, so the restart finds every object); SIGKILL at once
+        when its objects are discarded next (the grace always runs out)."""
         if self.proc and self.proc.poll() is None:
+            if not graceful:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+                return
             os.killpg(self.proc.pid, signal.SIGTERM)
             try:
                 self.proc.wait(STOP_GRACE_S)
@@ -122,7 +127,7 @@ def s3_session(tmp: Path) -> Iterator[str]:
     try:
         yield server.endpoint
     finally:
-        server.stop()
+        server.stop(graceful=False)  # a session's private store: its objects go with it
 
 
 def s3_kwargs(endpoint: str, prefix: str | None = None, bucket: str = TEST_BUCKET

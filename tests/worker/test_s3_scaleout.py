@@ -178,4 +178,4 @@ def test_store_outage_is_503_and_requeues_jobs_until_it_is_back(
         got = stack.http.get(f"/v1/jobs/{job_id}/artifacts/rigged.glb")
         assert got.content == direct["rigged.glb"]
     finally:
-        server.stop()
+        server.stop(graceful=False)  # this test's private store, discarded
