@@ -210,18 +210,30 @@ class Worker:
         self.kwargs, self.log_path, self.concurrency = kwargs, log_path, concurrency
         self.command = command
         self.proc: subprocess.Popen[bytes] | None = None
+        self._log_start = 0
 
     def start(self) -> Worker:
+        """Launch the worker and wait until it is ready."""
+        return self.launch().wait_ready()
+
+    def launch(self) -> Worker:
+        """Start the worker process without waiting (several start side by side, then
+        ``wait_ready`` on each)."""
         cmd = self.command or [
             sys.executable, "-m", "celery", "-A", "autoragdoll.worker.celery_app", "worker",
             "--pool=prefork", f"--concurrency={self.concurrency}", "-Q", self.kwargs["queue"],
             "--without-mingle", "--without-gossip", "--without-heartbeat", "--loglevel=INFO",
             "--hostname", f"{self.kwargs['queue']}-{secrets.token_hex(3)}@%h"]
-        start = self.log_path.stat().st_size if self.log_path.exists() else 0
+        self._log_start = self.log_path.stat().st_size if self.log_path.exists() else 0
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
         self.proc = subprocess.Popen(cmd, cwd=code_snapshot(), env=env_of(self.kwargs), stdout=log,
                                      stderr=subprocess.STDOUT, start_new_session=True)
+        return self
+
+    def wait_ready(self) -> Worker:
+        """Wait for the launched worker's "ready." line (AssertionError if it exits first)."""
+        start = self._log_start
 
         def ready() -> bool:
             if self.proc is not None and self.proc.poll() is not None:

@@ -67,8 +67,10 @@ def test_api_and_two_workers_share_only_redis_and_the_bucket(
         tmp_path: Path, s3_endpoint: str, s3_deployment: dict[str, Any]) -> None:
     base = {**s3_deployment, "test_stage_delay_s": 0.05}
     dirs = {name: tmp_path / name / "data" for name in ("api", "worker1", "worker2")}
-    workers = [cli_worker({**base, "data_dir": dirs[n]}, tmp_path / f"{n}.log").start()
-               for n in ("worker1", "worker2")]
+    workers = [cli_worker({**base, "data_dir": dirs[n]}, tmp_path / f"{n}.log").launch()
+               for n in ("worker1", "worker2")]  # both start side by side
+    for w in workers:
+        w.wait_ready()
     api = ApiServer({**base, "data_dir": dirs["api"]}, tmp_path / "api.log", command=[
         sys.executable, "-m", "autoragdoll.service.serve", "serve", "--no-worker",
         "--host", "127.0.0.1"])
