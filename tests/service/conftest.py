@@ -50,8 +50,9 @@ def deployment(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iter
     """Real Redis + `celery worker` + uvicorn, shared by the end-to-end service tests."""
     root = tmp_path_factory.mktemp("deployment")
     kwargs = settings_kwargs(root / "data", redis_url, max_upload_bytes=8_000_000)
-    worker = Worker(kwargs, root / "worker.log").start()
+    worker = Worker(kwargs, root / "worker.log").launch()  # starts while the API does
     api = ApiServer(kwargs, root / "api.log").start()
+    worker.wait_ready()
     dep = Deployment(kwargs, api, worker)
     try:
         yield dep

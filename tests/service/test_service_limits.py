@@ -166,8 +166,9 @@ def limited(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iterato
     settings = Settings(**kwargs)
     a, b = _keys(settings, "a", "b")
     (admin,) = _keys(settings, "ops", admin=True)
-    worker = Worker(kwargs, root / "worker.log").start()
+    worker = Worker(kwargs, root / "worker.log").launch()  # starts while the API does
     api = ApiServer(kwargs, root / "api.log").start()
+    worker.wait_ready()
     try:
         yield {"api": api, "a": a, "b": b, "admin": admin, "settings": settings}
     finally:

@@ -88,8 +88,9 @@ def stack(tmp_path_factory: pytest.TempPathFactory, redis_url: str) -> Iterator[
     access = open_access_store(settings)
     plaintext, key = new_key("studio")
     access.add_key(key)
-    worker = Worker(kwargs, root / "worker.log").start()
+    worker = Worker(kwargs, root / "worker.log").launch()  # starts while the API does
     api = ApiServer(kwargs, root / "api.log").start()
+    worker.wait_ready()
     receiver = Receiver()
     http = httpx.Client(base_url=api.url, timeout=60,
                         headers={"Authorization": f"Bearer {plaintext}"})
