@@ -68,4 +68,4 @@ def test_embedded_serve_runs_jobs_persistently(tmp_path: Path) -> None:
             job = wait_status(http, crash_id, FINAL, timeout=120)
             assert job["status"] == "succeeded" and job["attempts"] == 2, job
     finally:
-        third.stop()
+        third.stop(graceful=False)  # test over: its data dir is discarded

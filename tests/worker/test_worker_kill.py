@@ -103,7 +103,7 @@ def test_sigkill_of_serve_leaves_no_worker_and_the_job_reruns(tmp_path: Path) ->
             job = wait_status(http, job_id, FINAL, timeout=120)
             assert job["status"] == "succeeded" and job["attempts"] == 2, job
     finally:
-        second.stop()
+        second.stop(graceful=False)  # test over: its data and prefix are discarded
 
 
 def test_whole_tree_sigkill_in_redis_mode_recovers_within_a_minute(
@@ -125,7 +125,7 @@ def test_whole_tree_sigkill_in_redis_mode_recovers_within_a_minute(
                 assert job["status"] == "succeeded" and job["attempts"] == 2, job
                 assert "requeued 1 job(s)" in (tmp_path / "serve2.log").read_text()
         finally:
-            second.stop()
+            second.stop(graceful=False)  # test over: its data and prefix are discarded
     finally:
         delete_prefix(redis_url, kwargs["key_prefix"])
 
