@@ -5,9 +5,11 @@ The API enqueues by task name only; it never imports the worker's task code.
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from celery import Celery
+from kombu.exceptions import OperationalError as BrokerUnreachable
 from kombu.transport import sqlalchemy as kombu_sqla
 
 from autoragdoll.service.settings import Settings
@@ -18,6 +20,7 @@ TASK_DELIVER_WEBHOOK = "autoragdoll.deliver_webhook"
 SQLITE_POLL_INTERVAL_S = 0.05
 PUBLISH_RETRIES = 3
 BROKER_PING_TIMEOUT_S = 2.0
+log = logging.getLogger("autoragdoll.service.queue")
 
 
 class SqliteTransport(kombu_sqla.Transport):
@@ -84,11 +87,33 @@ class JobQueue:
 
     def enqueue(self, job_id: str) -> None:
         """Publish one run of ``job_id`` (raises when the broker is unreachable)."""
-        self._app.send_task(TASK_RUN_JOB, args=[job_id], queue=self._settings.queue)
+        self._publish(TASK_RUN_JOB, job_id)
 
     def enqueue_webhook(self, job_id: str) -> None:
         """Publish the delivery of the job's final-state webhook."""
-        self._app.send_task(TASK_DELIVER_WEBHOOK, args=[job_id], queue=self._settings.queue)
+        self._publish(TASK_DELIVER_WEBHOOK, job_id)
+
+    def _publish(self, task: str, job_id: str) -> None:
+        """Send ``task`` once more on a fresh connection when the pooled producer's channel
+        broke in a way kombu's own publish retry does not cover (seen on the SQLite
+        transport: a channel closed under a publish raises AttributeError). Connection
+        errors were already retried by kombu and are raised as they are. A message sent
+        twice is harmless: a run of a job that is no longer queued is a no-op, and a second
+        webhook task sends only to targets with no successful delivery yet."""
+        try:
+            self._app.send_task(task, args=[job_id], queue=self._settings.queue)
+            return
+        except BrokerUnreachable:  # kombu's retries are spent: the broker is down
+            raise
+        except Exception as exc:
+            with self._app.connection_for_write() as conn:
+                if isinstance(exc, tuple(conn.connection_errors)):
+                    raise
+                log.warning("publishing %s for job %s failed (%s: %s); retrying once on a "
+                            "new connection", task, job_id, type(exc).__name__, exc,
+                            extra={"job_id": job_id})
+                self._app.send_task(task, args=[job_id], queue=self._settings.queue,
+                                    connection=conn)
 
     def ping(self) -> None:
         """Raise when the broker cannot be reached."""
