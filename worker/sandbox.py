@@ -49,6 +49,12 @@ FRACTION_INTERVAL_S = 0.1
 # A child that died in native code while its address space was this close to the cap is
 # taken to have hit the memory limit.
 NEAR_CAP_SHARE = 0.9
+# Native code whose allocation failed at the cap may hang instead of raising or crashing
+# (seen under RLIMIT_AS in the skinning stage: deadlocks, besides SIGSEGV and SIGABRT). A
+# child near the cap that uses no CPU for STALL_S, or sends no progress for
+# NO_PROGRESS_NEAR_CAP_S, is killed, and its run fails as past the memory limit.
+STALL_S = 2.0
+NO_PROGRESS_NEAR_CAP_S = 30.0
 # Exit status of a child that hit the memory limit and could not even report it.
 EXIT_MEMORY = 86
 EXIT_REPORTED = 0
@@ -170,6 +176,9 @@ class _Child:
         self.rusage: Any = None
         self.peak_vm = 0
         self.stage: str | None = None
+        now = time.monotonic()
+        self.last_frame_at = now
+        self.cpu_seen: tuple[float, float] = (-1.0, now)  # child CPU seconds, when it changed
 
     def supervise(self, on_progress: Callable[[Progress], None], watch: Callable[[], None],
                   poll_s: float) -> ChildResult:
@@ -187,6 +196,7 @@ class _Child:
                         "pipeline-crashed", f"the pipeline process sent more than "
                         f"{self._max_bytes() // MIB} MiB of results", stage=self.stage),
                         self.usage())
+                self.last_frame_at = time.monotonic()
                 for frame in self.reader.feed(chunk):
                     if frame.get("kind") == "progress":
                         progress = Progress(str(frame["stage"]), int(frame["index"]),
@@ -195,10 +205,24 @@ class _Child:
                         on_progress(progress)
             if time.monotonic() >= next_watch:
                 self._sample_memory()
+                if self._stuck_at_cap():
+                    self.kill()  # its death record: SIGKILL near the cap, past the memory limit
+                    return self._outcome()
                 watch()
                 next_watch = time.monotonic() + poll_s
         self._reap()
         return self._outcome()
+
+    def _stuck_at_cap(self) -> bool:
+        """Near the memory cap, and using no CPU or sending nothing for a while."""
+        cap = self.limits.memory_bytes
+        if not cap or _vm_size_of(self.pid) < NEAR_CAP_SHARE * cap:
+            return False
+        now, cpu = time.monotonic(), _cpu_seconds(self.pid)
+        if cpu != self.cpu_seen[0]:
+            self.cpu_seen = (cpu, now)
+        return (now - self.cpu_seen[1] >= STALL_S
+                or now - self.last_frame_at >= NO_PROGRESS_NEAR_CAP_S)
 
     def _max_bytes(self) -> int:
         """Most result bytes the parent accepts: no more than the child could hold."""
@@ -290,6 +314,25 @@ class _FrameReader:
             out[name] = bytes(view[pos:pos + size])
             pos += size
         return out
+
+
+def _vm_size_of(pid: int) -> int:
+    """Current address-space size of a live process in bytes (0 when unknown)."""
+    try:
+        with open(f"/proc/{pid}/statm", "rb") as fh:
+            return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User plus system CPU seconds of a live process, all its threads (-1 when unknown)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return -1.0
 
 
 def _vm_peak(pid: int) -> int:

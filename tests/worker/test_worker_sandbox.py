@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from service_stack import sample_bytes, wait_for
 
+from autoragdoll.pipeline.errors import DegenerateMesh
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.service.problems import problem_type
 from autoragdoll.worker import sandbox
@@ -117,6 +118,58 @@ def test_allocation_failure_is_a_memory_limit(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setattr(sandbox, "run_pipeline", hog)
     err = failure(limits=Limits(memory_bytes=vm_size() + 100 * MIB))
     assert err.record["limit"] == "memory" and err.record["stage"] == "ragdoll"
+
+
+def _fill_to(share: float, cap: int) -> list[bytearray]:
+    """Touch memory until this process's address space is ``share`` of ``cap``."""
+    held = []
+    while vm_size() < share * cap:
+        held.append(bytearray(8 * MIB))
+    return held
+
+
+@pytest.mark.parametrize("busy", [False, True], ids=["deadlocked", "spinning"])
+def test_a_run_hung_at_the_memory_cap_is_a_memory_limit(monkeypatch: pytest.MonkeyPatch,
+                                                          busy: bool) -> None:
+    """Native code whose allocation failed at the cap may hang instead of failing: near the
+    cap, no CPU for STALL_S or no progress for NO_PROGRESS_NEAR_CAP_S ends the run."""
+    cap = vm_size() + 200 * MIB
+
+    def hung(*_: Any, progress: Any = None, **__: Any) -> None:
+        progress("skinning", 8, 11)
+        held = _fill_to(0.95, cap)
+        while True:
+            if not busy:
+                time.sleep(3600)  # a deadlock: no CPU at all
+        del held
+
+    monkeypatch.setattr(sandbox, "NO_PROGRESS_NEAR_CAP_S", 3.0)  # the forked child's parent
+    monkeypatch.setattr(sandbox, "run_pipeline", hung)
+    started = time.monotonic()
+    err = failure(limits=Limits(memory_bytes=cap))
+    assert err.record["limit"] == "memory" and err.record["stage"] == "skinning"
+    assert time.monotonic() - started < 20.0
+
+
+def test_a_busy_run_near_the_cap_that_reports_progress_is_left_alone(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    cap = vm_size() + 200 * MIB
+
+    def busy(*_: Any, progress: Any = None, **__: Any) -> Any:
+        progress("skinning", 8, 11)
+        held = _fill_to(0.95, cap)
+        end = time.monotonic() + 4.0
+        while time.monotonic() < end:  # CPU-bound and reporting, for longer than the limits
+            progress("skinning", 8, 11, 0.5)
+            sum(range(10_000))
+        del held
+        raise DegenerateMesh("finished the busy part")  # a typed end, not an allocation failure
+
+    monkeypatch.setattr(sandbox, "NO_PROGRESS_NEAR_CAP_S", 1.0)
+    monkeypatch.setattr(sandbox, "STALL_S", 1.0)
+    monkeypatch.setattr(sandbox, "run_pipeline", busy)
+    err = failure(limits=Limits(memory_bytes=cap))
+    assert err.record["code"] == "degenerate-mesh" and err.record.get("limit") is None, err.record
 
 
 @pytest.mark.parametrize("sig", [signal.SIGSEGV, signal.SIGABRT])
