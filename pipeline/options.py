@@ -61,6 +61,13 @@ class PipelineOptions(BaseModel):
     root: Literal["pelvis", "central"] = Field(
         "pelvis", description="Root choice: humanoid pelvis when found, else the most central joint."
     )
+    end_joints: bool = Field(
+        False,
+        description="Also write a joint at the far end of every chain (a tip such as "
+        "'hand_end' or Mixamo's 'HeadTop_End', which drives no vertex). Off, as in most glTF "
+        "rigs: each chain ends at its last bone's joint; the tips still shape the skin "
+        "weights and the bodies.",
+    )
     bone_names: Literal["standard", "vrm", "mixamo", "unreal"] = Field(
         "standard",
         description="Joint naming in skeleton.json, the GLB, ragdoll.json and MJCF: our own "

@@ -9,6 +9,7 @@ from typing import Any
 from autoragdoll.pipeline import (
     chordal_axis,
     decomposition,
+    end_joints,
     mesh_io,
     preview,
     projection,
@@ -121,6 +122,8 @@ def run_pipeline(
         skin = skinning.run(mesh, skel, options=opts, surface=surface, progress=report)
     with timer.stage("ragdoll"):
         doll = ragdoll.run(mesh, skel, options=opts)
+        if not opts.end_joints:  # chain tips have shaped weights and bodies; drop them now
+            skel, skin, doll = end_joints.drop(skel, skin, doll, surface)
     motion = None
     if opts.physics_preview and doll.bodies:
         with timer.stage("physics_preview") as report:

@@ -207,7 +207,8 @@ class Skeleton:
     positions : (j, 3) float64, world positions
     root : int, index of the root joint (always 0)
     vertex_joint : (n,) int64, the joint whose bone drives each vertex (the proximal
-        joint of the bone segment it lies on); every value is a joint with a child
+        joint of the bone segment it lies on); a joint with a child, or a chain's last
+        joint once its tip is dropped (see ``end_joints``)
     up : (3,) float64
     loops : joint index pairs closing a cut loop of the axis (the cut's two ends)
     classification : "biped", "quadruped" or "other"

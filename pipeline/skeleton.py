@@ -36,6 +36,7 @@ RDP_SHARE = 0.35  # simplification tolerance as a share of the branch's median r
 LONG_LIMB = 7.0  # a leaf branch longer than this many radii gets a middle joint
 GROUND_SHARE = 0.15  # leaves this low (share of the height) end legs
 MIN_BONE = 1.0  # middle joints at least this many median radii apart along the axis
+UPRIGHT_DEG = 30.0  # a single chain whose ends lie this close to the up axis stands up
 BLOB = 3.0  # a branch shorter than this many radii (a head, a bump) gets no middle joint
 MIDDLE = (1.0 / 3.0, 2.0 / 3.0)  # where that middle joint may go, by arc length
 NARROWING = 0.1  # a waist this much thinner than the limb on both sides of it is a joint
@@ -94,7 +95,7 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     else:
         roles = {joints.node_joint[n]: r for n, r in enumerate(axis.node_role)
                  if r and n in joints.node_joint}
-        root = _choose_root(joints, roles, options)
+        root = _choose_root(joints, roles, options, np.asarray(mesh.up, np.float64))
     order, parent = _tree_order(joints, root)
     names = _names(order, parent, joints.positions, roles, up)
     role_map: dict[str, str] = {}
@@ -507,17 +508,37 @@ def _graph(joints: _Joints) -> nx.Graph:
     return g
 
 
-def _choose_root(joints: _Joints, roles: dict[int, str], options: PipelineOptions) -> int:
-    """The pelvis when known and wanted, else the most central joint."""
+def _choose_root(joints: _Joints, roles: dict[int, str], options: PipelineOptions,
+                 up: F64) -> int:
+    """The pelvis when known and wanted; else, for ``pelvis``, the base of an upright chain;
+    else the most central joint."""
+    g = _graph(joints)
+    comp = max(nx.connected_components(g), key=len)
     if options.root == "pelvis":
         for j, r in roles.items():
             if r == "pelvis":
                 return j
-    g = _graph(joints)
-    comp = max(nx.connected_components(g), key=len)
+        base = _upright_base(g.subgraph(comp), joints.positions, up)
+        if base is not None:
+            return base
     dist = dict(nx.all_pairs_dijkstra_path_length(g.subgraph(comp), weight="length"))
     ecc = {n: max(d.values()) for n, d in dist.items()}
     return int(min(sorted(ecc), key=lambda n: (round(ecc[n], 9), n)))
+
+
+def _upright_base(g: nx.Graph, pos: F64, up: F64) -> int | None:
+    """The lower end of a joint graph that is one unbranched chain standing up (its ends
+    at most UPRIGHT_DEG from the up axis): a stalk or a standing tentacle is rooted at its
+    base, as riggers do, not in its middle. None for anything else."""
+    ends = [int(n) for n, d in g.degree if d == 1]
+    if len(ends) != 2 or any(d > 2 for _, d in g.degree):
+        return None
+    a, b = ends
+    d = pos[b] - pos[a]
+    length = float(np.linalg.norm(d))
+    if length <= 0.0 or abs(float(d @ up)) < np.cos(np.deg2rad(UPRIGHT_DEG)) * length:
+        return None
+    return a if float(pos[a] @ up) < float(pos[b] @ up) else b
 
 
 def _tree_order(joints: _Joints, root: int) -> tuple[list[int], dict[int, int]]:

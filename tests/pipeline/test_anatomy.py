@@ -20,8 +20,9 @@ from autoragdoll.pipeline.results import Mesh, PipelineResult, frozen_array
 
 
 @functools.cache
-def _run(name: str, bone_names: str = "standard") -> PipelineResult:
-    return run_pipeline(samples.to_mesh(samples.make(name)), PipelineOptions(bone_names=bone_names))
+def _run(name: str, bone_names: str = "standard", end_joints: bool = False) -> PipelineResult:
+    return run_pipeline(samples.to_mesh(samples.make(name)),
+                        PipelineOptions(bone_names=bone_names, end_joints=end_joints))
 
 
 def _moved(mesh: Mesh, rot: np.ndarray, scale: float) -> Mesh:
@@ -212,12 +213,12 @@ def test_a_short_growth_on_the_torso_is_no_limb_a_long_one_is(tip_x: float, extr
     one reaching two half widths past it keeps a chain of its own."""
     skel = _with_side_growth(tip_x).skeleton
     assert skel.classification == "biped"
-    tips = {"head_end", "toes_end_l", "toes_end_r", "hand_end_l", "hand_end_r"}
+    assert not any(n.endswith("_end") for n in skel.names)  # chain tips are not written
     others = [skel.positions[i] for i, n in enumerate(skel.names)
-              if n not in set(skel.humanoid.values()) | tips]
+              if n not in set(skel.humanoid.values())]
     assert bool(others) == extra
-    if extra:
-        assert max(p[0] for p in others) > 0.5
+    if extra:  # the growth's last joint lies well past the torso's side (0.23 m)
+        assert max(p[0] for p in others) > 0.4
 
 
 def _with_fingers() -> PipelineResult:
@@ -240,7 +241,7 @@ def _with_fingers() -> PipelineResult:
 def test_separated_fingers_get_phalanx_chains_a_closed_hand_none() -> None:
     """Fingers apart in the mesh: the longest gets the middle finger's proximal (where it
     leaves the hand), intermediate and distal joints in order out to its tip (0.95 m), and
-    each other finger a chain of intermediate, distal and tip joints. The plain sample's
+    each other finger a chain of intermediate and distal joints (its tip is not written). The plain sample's
     hands (one capsule each) get no finger joints."""
     res = _with_fingers()
     skel = res.skeleton
@@ -260,7 +261,7 @@ def test_separated_fingers_get_phalanx_chains_a_closed_hand_none() -> None:
             chain = [i]
             while (kids := np.flatnonzero(skel.parents == chain[-1])).size:
                 chain.append(int(kids[0]))
-            assert len(chain) == 3  # intermediate, distal, tip
+            assert len(chain) == 2  # intermediate, distal
             assert all(sx * skel.positions[j][0] > 0.80 for j in chain)
     assert skel.diagnostics["joints_inside"] == 1.0
     plain = _run("humanoid").skeleton.humanoid
@@ -270,7 +271,7 @@ def test_separated_fingers_get_phalanx_chains_a_closed_hand_none() -> None:
 def test_quadruped_tail_joint_sits_at_the_tails_root() -> None:
     """The tail's first joint is where the tail leaves the body (the sample's body ends
     0.2 m behind its hips), not at the pelvis; tail_mid lies between it and the tip."""
-    skel = _run("quadruped").skeleton
+    skel = _run("quadruped", end_joints=True).skeleton
     pos = {role: skel.positions[skel.names.index(name)] for role, name in skel.quadruped.items()}
     tip = skel.positions[skel.names.index("tail_end")]
     assert pos["tail"][0] < pos["pelvis"][0] - 0.1

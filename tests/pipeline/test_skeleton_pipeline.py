@@ -18,9 +18,9 @@ from tests.pipeline.skeleton_checks import has_spine, leaves
 
 
 @functools.cache
-def _run(name: str, lifting: str = "raycast") -> PipelineResult:
+def _run(name: str, lifting: str = "raycast", end_joints: bool = False) -> PipelineResult:
     mesh = samples.to_mesh(samples.make(name))
-    return run_pipeline(mesh, PipelineOptions(lifting=lifting))
+    return run_pipeline(mesh, PipelineOptions(lifting=lifting, end_joints=end_joints))
 
 
 def _transformed(mesh: Mesh, rot: np.ndarray, scale: float, shift: np.ndarray) -> Mesh:
@@ -81,9 +81,10 @@ def test_quadruped_gets_four_legs_head_and_torso_chain() -> None:
 
 
 def test_octopus_gets_eight_arms() -> None:
-    skel = _run("octopus").skeleton
+    skel = _run("octopus", end_joints=True).skeleton
     tips = [j for j in leaves(skel) if np.linalg.norm(skel.positions[j][[0, 2]]) > 0.5]
     assert len(tips) == 8
+    assert len(leaves(_run("octopus").skeleton)) == 8  # each arm's last joint, tip unwritten
 
 
 @pytest.mark.parametrize("name", ["humanoid"])
@@ -117,10 +118,15 @@ def test_timings_cover_every_stage_and_sum_to_total() -> None:
 
 
 def test_every_vertex_is_driven_by_a_joint_with_a_child() -> None:
-    skel = _run("humanoid").skeleton
-    has_child = np.zeros(len(skel.names), bool)
-    has_child[skel.parents[skel.parents >= 0]] = True
-    assert has_child[skel.vertex_joint].all()
+    """With the chain tips written, every driving joint has a child (a bone to lie on);
+    without them each vertex keeps its driving joint, now a leaf at a chain's end."""
+    full = _run("humanoid", end_joints=True).skeleton
+    has_child = np.zeros(len(full.names), bool)
+    has_child[full.parents[full.parents >= 0]] = True
+    assert has_child[full.vertex_joint].all()
+    short = _run("humanoid").skeleton
+    assert [short.names[j] for j in short.vertex_joint] == [full.names[j]
+                                                            for j in full.vertex_joint]
 
 
 def test_quadruped_topology_is_invariant_under_rotation_scale_translation() -> None:
@@ -156,8 +162,9 @@ def test_hands_on_hips_holes_are_cut_into_a_tree_with_a_spine() -> None:
     res = _run("akimbo")
     assert len(res.silhouette.rings) >= 3 and res.silhouette.ring_is_hole.sum() >= 2
     assert res.axis.diagnostics["cycles_cut"] >= 2
-    skel = res.skeleton
+    skel = _run("akimbo", end_joints=True).skeleton
     assert has_spine(skel) and len(leaves(skel)) == 5
+    assert has_spine(res.skeleton) and len(leaves(res.skeleton)) == 5
     truth = samples.make("akimbo").joints
     for side in ("l", "r"):
         hand = skel.positions[skel.names.index(f"hand_end_{side}")]
@@ -208,8 +215,9 @@ def _cylinder_mesh(radius: float, length: float) -> Mesh:
 def test_flat_ended_cylinder_is_a_straight_chain_with_its_joint_in_the_middle() -> None:
     """A straight, flat-capped, upright cylinder (radius 1, length 9): the outline's square
     corners must not pull the tips off the axis or read as bends, and with no narrowing the
-    middle joint is at the middle."""
-    res = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions())
+    middle joint is at the middle. It stands, so it is rooted at its base; by default its
+    top tip is not written."""
+    res = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions(end_joints=True))
     pos = res.skeleton.positions
     off_axis = np.linalg.norm(pos[:, [0, 2]], axis=1)
     assert off_axis.max() < 0.15
@@ -217,3 +225,6 @@ def test_flat_ended_cylinder_is_a_straight_chain_with_its_joint_in_the_middle() 
     assert len(pos) == 3
     assert abs(heights[1]) < 0.45
     assert heights[0] < -4.0 and heights[2] > 4.0
+    assert pos[res.skeleton.root, 1] == heights[0]
+    short = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions()).skeleton
+    np.testing.assert_allclose(short.positions, pos[:2])
