@@ -229,16 +229,21 @@ class Capsule(Shape):
         """Solves dist(q, s * segment) = s * r for s."""
         q = np.asarray(q, np.float64)
         r, h = float(size[0]), float(size[1])
-        rho = np.hypot(q[:, 0], q[:, 2])
+        x, z = q[:, 0], q[:, 2]
+        rho = np.hypot(x, z)
         a = np.abs(q[:, 1])
         side = rho / r
         if h <= EPS:
             return np.asarray(np.sqrt(rho**2 + a**2) / r, np.float64)
-        c = a**2 + rho**2
-        b = 2.0 * a * h
+        capped = np.flatnonzero(side * h < a)  # the rest lie beside the cylinder
+        if len(capped) == 0:
+            return side
+        ac, rc = a[capped], rho[capped]
+        c = ac**2 + rc**2
+        b = 2.0 * ac * h
         disc = np.maximum(b**2 + 4.0 * (r**2 - h**2) * c, 0.0)
-        cap = 2.0 * c / np.maximum(b + np.sqrt(disc), EPS)
-        return np.asarray(np.where(side * h >= a, side, cap), np.float64)
+        side[capped] = 2.0 * c / np.maximum(b + np.sqrt(disc), EPS)
+        return side
 
     def volume(self, size: F64) -> float:
         r, h = float(size[0]), float(size[1])
@@ -267,13 +272,17 @@ class Capsule(Shape):
     def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
         ball = _unit_ball(n, rng)
         r, h = float(size[0]), float(size[1])
-        in_cyl = rng.random(n) < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r)
-        cyl = ball[:, [0, 2]] / np.maximum(np.linalg.norm(ball[:, [0, 2]], axis=1), EPS)[:, None]
-        cyl *= np.sqrt(rng.random(n))[:, None] * r
-        pts = ball * r + np.where(ball[:, 1:2] >= 0, 1.0, -1.0) * np.array([0.0, h, 0.0])
-        y = (rng.random(n) * 2.0 - 1.0) * h
-        pts[in_cyl] = np.stack([cyl[:, 0], y, cyl[:, 1]], axis=1)[in_cyl]
-        return np.asarray(pts, np.float64)
+        in_cyl = np.flatnonzero(rng.random(n) < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r))
+        radial = np.sqrt(rng.random(n)[in_cyl]) * r
+        y = (rng.random(n)[in_cyl] * 2.0 - 1.0) * h
+        pts = ball * r
+        pts[:, 1] += np.where(ball[:, 1] >= 0, h, -h)  # the caps' centres
+        x, z = ball[in_cyl, 0], ball[in_cyl, 2]
+        norm = np.maximum(np.sqrt(x * x + z * z), EPS)
+        pts[in_cyl, 0] = x / norm * radial
+        pts[in_cyl, 1] = y
+        pts[in_cyl, 2] = z / norm * radial
+        return pts
 
     def radius(self, size: F64) -> float:
         return float(size[0] + size[1])
