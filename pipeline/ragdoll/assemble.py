@@ -16,7 +16,12 @@ from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.ragdoll import fit as fitting
 from autoragdoll.pipeline.ragdoll import merge, physics, separate
 from autoragdoll.pipeline.ragdoll.fit import OVERLAP_SAMPLES, Fit
-from autoragdoll.pipeline.ragdoll.measure import adjacent_pairs, coverage, overlap_ratio, swing_axes
+from autoragdoll.pipeline.ragdoll.measure import (
+    adjacent_pairs,
+    coverage,
+    overlap_ratios,
+    swing_axes,
+)
 from autoragdoll.pipeline.ragdoll.shapes import EPS, shape_of
 from autoragdoll.pipeline.results import (
     F64,
@@ -293,8 +298,9 @@ def _diagnostics(mesh: Mesh, doll: Ragdoll, rounds: int, seed: int) -> dict[str,
     """Body count, total mass, worst overlaps and vertex coverage."""
     adjacent = adjacent_pairs(doll)
     worst_far, worst_adj = 0.0, 0.0
-    for a, b in fitting.near_pairs([_as_fit(x) for x in doll.bodies]):
-        r = overlap_ratio(doll.bodies[a], doll.bodies[b], samples=OVERLAP_SAMPLES, seed=seed)
+    pairs = fitting.near_pairs([_as_fit(x) for x in doll.bodies])
+    ratios = overlap_ratios(doll.bodies, pairs, samples=OVERLAP_SAMPLES, seed=seed)
+    for (a, b), r in zip(pairs, ratios, strict=True):
         if (a, b) in adjacent:
             worst_adj = max(worst_adj, r)
         else:

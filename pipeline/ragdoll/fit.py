@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline import geometry
-from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape
+from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape, row_norms
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
 
 # Fitting: share of a segment's vertices the fitted body contains; percentile of the extent.
@@ -103,7 +103,7 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
     tri = verts[faces]
-    area = np.linalg.norm(geometry.cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = row_norms(geometry.cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     if len(faces) == 0 or float(area.sum()) <= EPS:
         return verts[rigged], owner[rigged]
     # Its own draw order (faces by rng.choice, then barycentrics): the fitted bodies, and the
@@ -115,8 +115,12 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     bary = np.column_stack([1.0 - w.sum(axis=1), w])
     samples = np.einsum("sk,skd->sd", bary, tri[face])
     cand = owner[faces[face]]
-    dist = np.stack([bone_distance(samples, cand[:, k], skel) for k in range(3)], axis=1)
-    label = cand[np.arange(len(cand)), np.argmin(dist, axis=1)]
+    label = cand[:, 0].copy()
+    mixed = np.flatnonzero((cand[:, 1] != cand[:, 0]) | (cand[:, 2] != cand[:, 0]))
+    if len(mixed):  # a face within one segment needs no distances
+        dist = np.stack([bone_distance(samples[mixed], cand[mixed, k], skel) for k in range(3)],
+                        axis=1)
+        label[mixed] = cand[mixed, np.argmin(dist, axis=1)]
     return np.vstack([verts[rigged], samples]), np.concatenate([owner[rigged], label])
 
 
@@ -237,7 +241,7 @@ def _limb_core(pts: F64, a: F64, b: F64) -> F64:
     if length2 <= EPS:
         return pts
     t = (pts - a) @ ab / length2
-    rho = np.linalg.norm(pts - a - np.outer(t, ab), axis=1)
+    rho = row_norms(pts - a - np.outer(t, ab))
     mid = (t > CORE_SPAN[0]) & (t < CORE_SPAN[1])
     if int(mid.sum()) < MIN_CORE_POINTS:
         return pts
@@ -248,8 +252,7 @@ def _limb_core(pts: F64, a: F64, b: F64) -> F64:
 def _fit_in_frame(pts: F64, axes: F64, shape: Shape, scale: float) -> Fit:
     """Robust extent in the given axes, scaled so FIT_QUANTILE of the points are inside."""
     q = pts @ axes
-    lo = np.percentile(q, EXTENT_PERCENTILE, axis=0)
-    hi = np.percentile(q, 100.0 - EXTENT_PERCENTILE, axis=0)
+    lo, hi = np.percentile(q, [EXTENT_PERCENTILE, 100.0 - EXTENT_PERCENTILE], axis=0)
     tiny = MIN_SIZE_SHARE * scale
     half = np.maximum((hi - lo) / 2.0, tiny)
     centre_local = (hi + lo) / 2.0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -33,6 +35,25 @@ def overlap_ratio(a: Body, b: Body, *, samples: int, seed: int = 0) -> float:
     local = shape_of(small.shape).sample_inside(small.size, samples, rng)
     world = local @ small.axes.T + small.position
     return float(np.mean(body_level(big, world) <= 1.0))
+
+
+def overlap_ratios(bodies: Sequence[Body], pairs: Sequence[tuple[int, int]], *, samples: int,
+                   seed: int = 0) -> list[float]:
+    """:func:`overlap_ratio` of each pair of bodies (indices), the same numbers, each body's
+    samples drawn (and each body's frame made) once."""
+    axes = {i: bodies[i].axes for pair in pairs for i in pair}
+    volume = {i: body_volume(bodies[i]) for i in axes}
+    world: dict[int, F64] = {}
+    out = []
+    for a, b in pairs:
+        small, big = (a, b) if volume[a] <= volume[b] else (b, a)
+        if small not in world:
+            body = bodies[small]
+            local = shape_of(body.shape).sample_inside(body.size, samples, np.random.default_rng(seed))
+            world[small] = local @ axes[small].T + body.position
+        q = (world[small] - bodies[big].position) @ axes[big]
+        out.append(float(np.mean(shape_of(bodies[big].shape).level(bodies[big].size, q) <= 1.0)))
+    return out
 
 
 def coverage(mesh: Mesh, doll: Ragdoll, *, grow: float = COVERAGE_GROW) -> float:

@@ -36,10 +36,17 @@ _SPHERE = _unit_surface(SURFACE_SAMPLES)
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
 
 
+def row_norms(v: F64) -> F64:
+    """Lengths of the rows of (n, 3) v: np.linalg.norm(v, axis=1), the same sums in the same
+    order, without its slow reduction over a short axis."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    return np.asarray(np.sqrt(x * x + y * y + z * z), np.float64)
+
+
 def _unit_ball(n: int, rng: np.random.Generator) -> F64:
     """(n, 3) points uniform in the unit ball."""
     ball = rng.normal(size=(n, 3))
-    ball *= (rng.random(n) ** (1.0 / 3.0) / np.linalg.norm(ball, axis=1))[:, None]
+    ball *= (rng.random(n) ** (1.0 / 3.0) / row_norms(ball))[:, None]
     return ball
 
 
@@ -134,8 +141,7 @@ class Ellipsoid(Shape):
     kind = "ellipsoid"
 
     def level(self, size: F64, q: F64) -> F64:
-        radii = np.broadcast_to(size, (3,))
-        return np.asarray(np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1)), np.float64)
+        return row_norms(np.asarray(q, np.float64) / np.broadcast_to(size, (3,)))
 
     def volume(self, size: F64) -> float:
         return 4.0 / 3.0 * math.pi * float(np.prod(size))
@@ -164,8 +170,7 @@ class Sphere(Shape):
     kind = "sphere"
 
     def level(self, size: F64, q: F64) -> F64:
-        radii = np.full(3, size[0])
-        return np.asarray(np.sqrt(((np.asarray(q, np.float64) / radii) ** 2).sum(axis=1)), np.float64)
+        return row_norms(np.asarray(q, np.float64) / np.full(3, size[0]))
 
     def volume(self, size: F64) -> float:
         return 4.0 / 3.0 * math.pi * float(size[0]) ** 3
@@ -195,7 +200,8 @@ class Box(Shape):
     kind = "box"
 
     def level(self, size: F64, q: F64) -> F64:
-        return np.asarray(np.abs(np.asarray(q, np.float64) / size).max(axis=1), np.float64)
+        a = np.abs(np.asarray(q, np.float64) / size)
+        return np.asarray(np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]), np.float64)
 
     def volume(self, size: F64) -> float:
         return 8.0 * float(np.prod(size))
