@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline import geometry
-from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape, row_norms
+from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape, quantile, quantiles, row_norms
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
 
 # Fitting: share of a segment's vertices the fitted body contains; percentile of the extent.
@@ -245,20 +245,23 @@ def _limb_core(pts: F64, a: F64, b: F64) -> F64:
     mid = (t > CORE_SPAN[0]) & (t < CORE_SPAN[1])
     if int(mid.sum()) < MIN_CORE_POINTS:
         return pts
-    keep = rho <= CORE_RADIUS_FACTOR * float(np.quantile(rho[mid], FIT_QUANTILE))
+    keep = rho <= CORE_RADIUS_FACTOR * quantile(rho[mid], FIT_QUANTILE)
     return pts[keep] if int(keep.sum()) >= MIN_CORE_POINTS else pts
 
 
 def _fit_in_frame(pts: F64, axes: F64, shape: Shape, scale: float) -> Fit:
     """Robust extent in the given axes, scaled so FIT_QUANTILE of the points are inside."""
     q = pts @ axes
-    lo, hi = np.percentile(q, [EXTENT_PERCENTILE, 100.0 - EXTENT_PERCENTILE], axis=0)
+    # np.percentile(q, [p, 100 - p], axis=0), the same numbers
+    lo, hi = np.array([quantiles(q[:, k], (EXTENT_PERCENTILE / 100.0,
+                                           (100.0 - EXTENT_PERCENTILE) / 100.0))
+                       for k in range(3)]).T
     tiny = MIN_SIZE_SHARE * scale
     half = np.maximum((hi - lo) / 2.0, tiny)
     centre_local = (hi + lo) / 2.0
     local = q - centre_local
     size = shape.initial_size(local, half, tiny, FIT_QUANTILE)
-    size *= max(float(np.quantile(shape.level(size, local), FIT_QUANTILE)), EPS)
+    size *= max(quantile(shape.level(size, local), FIT_QUANTILE), EPS)
     size = np.maximum(size, shape.floor_size(tiny))
     return Fit(shape, axes, axes @ centre_local, size, size * MIN_EXTENT_SHARE)
 

@@ -43,6 +43,39 @@ def row_norms(v: F64) -> F64:
     return np.asarray(np.sqrt(x * x + y * y + z * z), np.float64)
 
 
+def quantiles(x: F64, qs: tuple[float, ...]) -> list[float]:
+    """np.quantile(x, q) for each q of a 1-D float array (numpy's default linear method):
+    the same numbers by the same arithmetic, without its overhead (about 0.1 ms a call)."""
+    x = np.asarray(x, np.float64)
+    n = len(x)
+    if n == 0:
+        return [float(np.quantile(x, q)) for q in qs]  # numpy's own error
+    cuts = []
+    for q in qs:
+        v = (n - 1) * q
+        if v >= n - 1:  # numpy takes the last value, its gamma measured from index -1
+            cuts.append((v, n - 1, n - 1, v + 1.0))
+        elif v < 0:
+            cuts.append((v, 0, 0, v))
+        else:
+            lo = math.floor(v)
+            cuts.append((v, lo, lo + 1, v - lo))
+    part = np.partition(x, sorted({k for _, lo, hi, _ in cuts for k in (lo, hi)} | {n - 1}))
+    if math.isnan(part[-1]):
+        return [math.nan] * len(qs)
+    out = []
+    for _, lo, hi, t in cuts:
+        a, b = float(part[lo]), float(part[hi])
+        diff = b - a
+        out.append(b - diff * (1.0 - t) if t >= 0.5 else a + diff * t)
+    return out
+
+
+def quantile(x: F64, q: float) -> float:
+    """np.quantile(x, q), the same number (see :func:`quantiles`)."""
+    return quantiles(x, (q,))[0]
+
+
 def _unit_ball(n: int, rng: np.random.Generator) -> F64:
     """(n, 3) points uniform in the unit ball."""
     ball = rng.normal(size=(n, 3))
@@ -103,8 +136,9 @@ class Shape(ABC):
 
     # -------------------------------------------------------------- fitting
 
-    def initial_size(self, local: F64, half: F64, tiny: float, quantile: float) -> F64:
-        """Size before scaling, from centred local points and their robust half extents."""
+    def initial_size(self, local: F64, half: F64, tiny: float, share: float) -> F64:
+        """Size before scaling, from centred local points and their robust half extents
+        (``share`` of the points inside)."""
         return half.copy()
 
     def floor_size(self, tiny: float) -> F64 | float:
@@ -302,8 +336,8 @@ class Capsule(Shape):
     def contact_radius(self, size: F64) -> float:
         return float(size[0])
 
-    def initial_size(self, local: F64, half: F64, tiny: float, quantile: float) -> F64:
-        r = max(float(np.quantile(np.hypot(local[:, 0], local[:, 2]), quantile)), tiny)
+    def initial_size(self, local: F64, half: F64, tiny: float, share: float) -> F64:
+        r = max(quantile(np.hypot(local[:, 0], local[:, 2]), share), tiny)
         return np.array([r, max(float(half[1]) - r, 0.0)])
 
     def floor_size(self, tiny: float) -> F64 | float:
