@@ -26,7 +26,8 @@ CHEST_RANGE = (0.5, 0.9)  # the chest sits in this part of the pelvis -> neck li
 CHEST_DEFAULT = 0.75  # ... at 75% of it when no arm root tells
 GAP_CLOSE = 0.03  # gaps narrower than 2 x this share of the height are closed for that test
 SPINE_INSIDE = 0.95  # share of the straight pelvis-neck line that must lie in the outline
-MAX_STANCE = 0.55  # a biped's feet stand closer together than this share of its height
+MAX_STANCE = 0.55  # a biped's legs stand closer together than this share of its height
+#   (measured at the top of the foot zone: toes may splay)
 TORSO_GROW = 1.15  # torso region: inscribed disks along the spine, grown by 15%
 UPRIGHT_VIEW = 0.7  # |cos| between up and image +y above which a biped can be recognised
 SIDE_APART = 0.05  # two leaves this share of the width apart sideways are distinct feet
@@ -98,7 +99,9 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     if legs is None:
         return None
     lx = sorted((pos[legs[0]][0], pos[legs[1]][0]))
-    if lx[1] - lx[0] > MAX_STANCE * h:  # feet this far apart are fore and hind legs
+    ankle = miny + FOOT_ZONE * h
+    ax = sorted(_above(g, pos, leg, ankle)[0] for leg in legs)
+    if ax[1] - ax[0] > MAX_STANCE * h:  # legs this far apart are fore and hind legs
         return None
     crotch = _crotch(sil, lx, miny, maxy)
     if crotch is None:
@@ -119,6 +122,13 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     if abs(centre[0] - crotch[0]) > HEAD_LEAN * (centre[1] - crotch[1]):  # sits at a corner
         return None  # a head far forward of the hips: a camel or a horse, not a biped
     return _Humanoid(legs=legs, head=head, crotch=crotch)
+
+
+def _above(g: nx.Graph, pos: dict[int, F64], leaf: int, y: float) -> F64:
+    """The first node of a leaf's chain at or above height ``y`` (the chain's last node if
+    none is): where a leg stands, measured above its foot, which may splay sideways."""
+    chain = leaf_chain(g, leaf)
+    return next((pos[n] for n in chain if pos[n][1] >= y), pos[chain[-1]])
 
 
 def _distinct(nodes: list[int], pos: dict[int, F64], tol: float) -> list[int]:

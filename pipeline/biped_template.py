@@ -45,6 +45,10 @@ TOE_LEVEL = 0.35  # toe joints at this share of the ankle's height above the gro
 PHALANGES = (0.45, 0.75)  # intermediate and distal joints, shares of a finger from its root
 PALM = 0.45  # the knuckles this share of the way from the wrist to the longest finger's tip
 MIN_ARM = 0.12  # an arm reaches at least this share of the height from the chest
+HANGING_MIN = 0.34  # an arm whose upper part points down more than 20 degrees is held down
+ARM_PROBE = (0.1, 0.3)  # ...its upper part's line: through these shares of the arm
+SHOULDER_RISE = 0.3  # a held-down arm's upper arm at this share of the way chest -> neck
+SHOULDER_INSET = 0.6  # ...no nearer the spine than this many torso half widths
 
 REQUIRED = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
             "rightUpperLeg", "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm",
@@ -209,12 +213,14 @@ def limb_path(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> LimbPath:
 
 def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbPath, head: LimbPath,
           legs: list[LimbPath], up: F64, height: float) -> list[LimbPath] | None:
-    """The longest limb on each side hanging from the chest or the neck."""
+    """The longest limb on each side hanging from the spine above the pelvis (the chest, or
+    lower for arms held down, whose axis meets the torso's low) or the neck."""
     used = set(spine.nodes) | set(head.nodes) | {n for lg in legs for n in lg.nodes}
     lateral = horizontal(legs[0].points[-1] - legs[1].points[-1], up)
     cands: list[tuple[float, LimbPath]] = []
-    for base in ("chest", "neck"):
-        b = roles[base]
+    bases = dict.fromkeys([roles["chest"], roles["neck"],
+                           *(n for n in spine.nodes if n != roles["pelvis"])])
+    for b in bases:
         for nb in g.neighbors(b):
             if nb in used:
                 continue
@@ -339,10 +345,11 @@ def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
     return path.at(s0 + share * span)
 
 
-def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64,
+def _place_arm(arm: LimbPath, chest: F64, neck: F64, half_width: float, up: F64,
               junctions: frozenset[int] = frozenset()) -> dict[str, F64]:
     """Shoulder, upper arm, elbow, wrist and hand tip of one arm (``arm`` runs chest -> tip):
-    the upper arm where the arm's axis leaves the torso's half width, else at its root. When
+    the upper arm where the arm's axis leaves the torso's half width, else at its root, and
+    for an arm held down, up along its line at shoulder height (:func:`_raised_root`). When
     the hand's fingers are apart in the mesh (the axis forks past the wrist, at a node in
     ``junctions``, past the elbow), the longest finger, which the arm's axis runs out along,
     gets the middle finger's chain: proximal where it leaves the palm (the fork, or ``PALM``
@@ -353,6 +360,7 @@ def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64,
     first = int(np.argmax(out)) if out.any() else -1
     if 0 <= first < len(arm.points) - 2:
         limb = LimbPath(arm.points[first:], arm.radius[first:], arm.branches, arm.nodes, [0])
+    limb = _raised_root(limb, chest, neck, half_width, up)
     upper = limb.points[0]
     arc = limb.arc
     length = float(arc[-1])
@@ -382,6 +390,35 @@ def _place_arm(arm: LimbPath, chest: F64, half_width: float, up: F64,
         out.update(MiddleProximal=finger.points[0], MiddleIntermediate=finger.at(PHALANGES[0] * f_len),
                    MiddleDistal=finger.at(PHALANGES[1] * f_len))
     return out
+
+
+def _raised_root(limb: LimbPath, chest: F64, neck: F64, half_width: float, up: F64) -> LimbPath:
+    """An arm held down meets the torso's outline at the armpit, below the shoulder: its
+    axis is prolonged back up along the upper arm's line to shoulder height (``SHOULDER_RISE``
+    of the way from the chest to the neck), no nearer the spine than ``SHOULDER_INSET``
+    half widths. An arm held out level, or raised, is left as it is."""
+    length = float(limb.arc[-1])
+    p0, d = limb.at(ARM_PROBE[0] * length), limb.at(ARM_PROBE[1] * length)
+    d = d - p0
+    norm = float(np.linalg.norm(d))
+    if norm <= 0.0:
+        return limb
+    d = d / norm
+    drop = -float(d @ up)
+    target = float((chest + SHOULDER_RISE * (neck - chest)) @ up)
+    rise = target - float(p0 @ up)
+    if drop < HANGING_MIN or float(limb.points[0] @ up) >= target:
+        return limb
+    t = np.linspace(0.0, rise / drop, 33)
+    q = p0[None] - t[:, None] * d[None]
+    ok = np.linalg.norm(horizontal(q - chest, up), axis=1) >= SHOULDER_INSET * half_width
+    k = int(np.argmin(ok)) - 1 if not ok.all() else len(t) - 1
+    if k <= 0:
+        return limb
+    rest = limb.arc > ARM_PROBE[0] * length  # the line replaces the bend into the armpit
+    return LimbPath(np.vstack([q[k], p0, limb.points[rest]]),
+                    np.concatenate([limb.radius[:1], limb.radius[:1], limb.radius[rest]]),
+                    limb.branches, limb.nodes, [0])
 
 
 # ----------------------------------------------------------------------------- facing
@@ -440,7 +477,8 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
     half_width = float(np.max(spine.radius[(spine.arc >= TORSO_WIDTH[0] * length)
                                               & (spine.arc <= TORSO_WIDTH[1] * length)]))
     for side, arm in zip(("left", "right"), arms, strict=True):
-        for bone, p in _place_arm(arm, pos["chest"], half_width, up, junctions).items():
+        for bone, p in _place_arm(arm, pos["chest"], pos["neck"], half_width, up,
+                                  junctions).items():
             pos[side + bone] = p
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     for side, lg in zip(("left", "right"), placed, strict=True):

@@ -10,7 +10,7 @@ Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped``
 ``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail``, ``tail_mid``, and for each
 leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
 or shoulder), ``<leg>_lower`` (knee, hock or elbow), ``<leg>_foot`` (fetlock, ankle or wrist).
-Tips, not in the map: ``head_end``, ``tail_end``, ``<leg>_end``.
+Tips, not in the map (written only with the end_joints option): ``head_end``, ``tail_end``, ``<leg>_end``.
 """
 
 from __future__ import annotations
@@ -75,14 +75,25 @@ def build(mesh: Mesh, curve: CurveSkeleton) -> Template | None:
     heads = [n for n in others if n in dist[0] and float(np.min([d[n] for d in dist])) >= MIN_TAIL * height]
     if not heads:
         return None
-    head = max(heads, key=lambda n: (float(curve.nodes[n] @ up), -n))
-    front = 0 if dist[0][head] < dist[1][head] else 1
+    top = max(heads, key=lambda n: (float(curve.nodes[n] @ up), -n))
+    front = 0 if dist[0][top] < dist[1][top] else 1
     hind_end, front_end = ends[1 - front], ends[front]
     hind_pair, front_pair = pairs[1 - front], pairs[front]
+    head = _snout(curve, [n for n in heads if dist[front][n] < dist[1 - front][n]] or [top],
+                  curve.nodes[front_end] - curve.nodes[hind_end], up)
     tails = [n for n in heads if n != head and dist[1 - front][n] < dist[front][n]]
     tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
     return _assemble(g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
                      tail)
+
+
+def _snout(curve: CurveSkeleton, cands: list[int], body: F64, up: F64) -> int:
+    """The head's leaf: of the leaves on the front side (the highest leaf tells which side
+    that is), the one reaching farthest forward along the body; ears and horns stand higher
+    but not as far forward as the muzzle."""
+    ahead = body - float(body @ up) * up
+    ahead = ahead / max(float(np.linalg.norm(ahead)), 1e-12)
+    return max(cands, key=lambda n: (round(float(curve.nodes[n] @ ahead), 12), -n))
 
 
 def _feet(curve: CurveSkeleton, leaves: list[int], up: F64, ground: float, height: float,

@@ -11,7 +11,8 @@ from autoragdoll.pipeline.results import PipelineResult
 from tests.conftest import SHARED_MODELS
 
 HUMANOIDS = ("cesiumman.glb", "sinbad.glb", "smpl_man_tpose.obj", "homer.obj", "knight_low.off",
-             "rignet_9477_girl.obj", "robot_expressive.glb", "elephant.obj")
+             "rignet_9477_girl.obj", "robot_expressive.glb", "elephant.obj", "armadillo.obj",
+             "armadillo_low.obj")
 QUADRUPEDS = ("cow.off", "horse.ply", "camel.obj", "fox.glb")
 # Models whose file is not +Y up (checked by where the hooves are); a user passes --up-axis.
 UP_AXES = {"horse.ply": "+z"}

@@ -276,3 +276,72 @@ def test_quadruped_tail_joint_sits_at_the_tails_root() -> None:
     tip = skel.positions[skel.names.index("tail_end")]
     assert pos["tail"][0] < pos["pelvis"][0] - 0.1
     assert tip[0] < pos["tail_mid"][0] < pos["tail"][0]
+
+
+def test_a_biped_with_splayed_feet_is_still_a_biped() -> None:
+    """Feet turned out flat along the ground put the toe tips 1.2 m apart (0.66 of the
+    height, wider than a biped's stance); the legs stand 0.24 m apart above the feet, so the
+    figure is a biped with its feet on the right sides."""
+    import manifold3d
+
+    base = samples.humanoid()
+    parts = [manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32)))]
+    for sx in (1.0, -1.0):
+        parts.append(samples._capsule((sx * 0.12, 0.09, 0.0), (sx * 0.58, 0.05, 0.04), 0.045, 24))
+    s = samples.Sample(samples._to_trimesh(parts, 24), base.joints, base.parents, "humanoid")
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "biped", skel.diagnostics["classification"]
+    left = np.cross(skel.up, skel.forward)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        foot = skel.positions[skel.names.index(skel.humanoid[f"{side}Foot"])]
+        assert sign * float(foot @ left) > 0.1
+
+
+def _lowered_arm(angle_deg: float) -> dict[str, tuple[float, float, float]]:
+    """The sample's left arm (shoulder at 1.42 m) turned ``angle_deg`` down from T-pose."""
+    a = np.deg2rad(angle_deg)
+    d = np.array([np.cos(a), -np.sin(a), 0.0])
+    shoulder = np.array([0.19, 1.42, 0.0])
+    pts = {"shoulder_l": shoulder, "elbow_l": shoulder + 0.27 * d,
+           "wrist_l": shoulder + 0.53 * d, "hand_l": shoulder + 0.63 * d}
+    return {k: (float(v[0]), float(v[1]), float(v[2])) for k, v in pts.items()}
+
+
+@pytest.mark.parametrize("angle", [45.0, 70.0, 80.0])
+def test_arms_held_down_get_their_shoulders_elbows_and_wrists(angle: float) -> None:
+    """A-pose to arms almost at the sides: an arm's axis meets the torso at the armpit, well
+    below the shoulder; the figure is still a biped and its arm joints sit within 4% of the
+    height (7 cm) of the true shoulder, elbow and wrist."""
+    s = samples.humanoid(arms=_lowered_arm(angle))
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "biped", skel.diagnostics["classification"]
+    for side, sfx in (("left", "_l"), ("right", "_r")):
+        for bone, joint in (("UpperArm", "shoulder"), ("LowerArm", "elbow"), ("Hand", "wrist")):
+            got = skel.positions[skel.names.index(skel.humanoid[side + bone])]
+            err = float(np.linalg.norm(got - np.array(s.joints[joint + sfx])))
+            assert err < 0.07, (side + bone, err)
+
+
+def test_a_quadrupeds_head_runs_to_its_muzzle_not_to_its_ears() -> None:
+    """Ears 25 cm tall on the sample's head stand higher than its muzzle (out to x = 1.21 m);
+    the head chain still runs out to the muzzle, and the head joint lies between neck and
+    muzzle."""
+    import manifold3d
+
+    base = samples.quadruped()
+    parts = [manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32)))]
+    for z in (0.05, -0.05):
+        parts.append(samples._capsule((0.84, 1.40, z), (0.80, 1.65, z), 0.03, 24))
+    parts.append(samples._capsule((0.95, 1.35, 0.0), (1.15, 1.28, 0.0), 0.06, 24))
+    s = samples.Sample(samples._to_trimesh(parts, 24), base.joints, base.parents, "quadruped")
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False,
+                                                            end_joints=True)).skeleton
+    assert skel.classification == "quadruped", skel.diagnostics["classification"]
+    tip = skel.positions[skel.names.index("head_end")]
+    head = skel.positions[skel.names.index(skel.quadruped["head"])]
+    assert tip[0] > 1.1 and tip[1] < 1.45
+    assert 0.75 < head[0] < tip[0]
