@@ -1,28 +1,18 @@
 """Physics preview stage: the ragdoll (its own MJCF, ``ragdoll.xml``) dropped onto the floor
 in MuJoCo, sampled as every skin joint's world pose.
 
-The drop is the one the physics tests run (at a coarser step, see below): the root raised
-by half the model's height, then about 3 s of simulation, sampled at 30 frames per second.
-Each MJCF body frame is world-aligned at bind pose (origin at its pivot, the root's at its
-centre of mass), so a body's motion is its frame's pose now times the inverse of its bind
-pose; a skin joint moves with its own body, or with its nearest ancestor's when it has none
-(as in rigged.glb), and a joint with neither stays at bind pose.
+The drop is the one the physics tests run: the root raised by half the model's height,
+then about 3 s of simulation, sampled at 30 frames per second. Each MJCF body frame is
+world-aligned at bind pose (origin at its pivot, the root's at its centre of mass), so a
+body's motion is its frame's pose now times the inverse of its bind pose; a skin joint
+moves with its own body, or with its nearest ancestor's when it has none (as in
+rigged.glb), and a joint with neither stays at bind pose.
 
 The preview runs ragdoll.xml with its noslip passes off (PREVIEW_NOSLIP_ITERATIONS). Those
 passes stop the slow creep of resting contacts, which matters to a long simulation in an
 engine but not to a 3 s picture, and they are most of the step's cost: on the octopus
 sample the drop took 6.0 s of CPU with them and 1.1 s without, and the end pose moved by
 0.5% of the model's extent.
-
-It also steps at PREVIEW_TIMESTEP_FACTOR times ragdoll.xml's time step. The cost is steps
-times bodies, whatever the mesh (3000 steps for a person, 0.3 s of the 0.6 s a 1k-vertex
-humanoid took); contacts and limits keep their time constant in seconds (ragdoll.xml's
-CONTACT_STEPS of its own steps, 3 preview steps, MuJoCo needs 2). On the 23 development
-models and two procedural humanoids (1.3k and 9.6k vertices) every drop stays finite and
-warning-free and falls and lands as before, at half the CPU; the fall itself is another
-sample of the same motion (end joint positions moved by a median of 7% of the model's
-height, at most 57% for the 9.6k humanoid), and the end speed (largest |qvel|) has the same
-median (0.05) and a lower maximum (0.7 against 4.1).
 """
 
 from __future__ import annotations
@@ -38,7 +28,6 @@ PREVIEW_SECONDS = 3.0
 PREVIEW_FPS = 30
 DROP_HEIGHT_SHARE = 0.5  # the root starts this share of the model's height above bind pose
 PREVIEW_NOSLIP_ITERATIONS = 0  # ragdoll.xml's own noslip passes are off in the preview
-PREVIEW_TIMESTEP_FACTOR = 2.0  # the preview steps this many times ragdoll.xml's time step
 PROGRESS_EVERY_FRAMES = 10
 
 
@@ -65,7 +54,6 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     report = progress or (lambda f: None)
     model = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(doll, skel).decode())
     model.opt.noslip_iterations = PREVIEW_NOSLIP_ITERATIONS
-    model.opt.timestep *= PREVIEW_TIMESTEP_FACTOR
     data = mujoco.MjData(model)
     up = np.asarray(doll.up, np.float64)
     up = up / np.linalg.norm(up)
