@@ -71,7 +71,8 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> Ragdoll:
     welds = tuple(replace(c, pivot=frozen_array(unit.point(c.pivot))) for c in welds)
     loops = _loop_constraints(skel, joints, body_parent) + welds  # pivots from the real joints
     up = frozen_array(skel.up, np.float64)
-    bodies, span, friction = _make_bodies(fits, joints, skel, options, mesh_volume(mesh), up)
+    bodies, span, friction = _make_bodies(fits, joints, skel, options, mesh_volume(mesh),
+                                          bool(mesh.watertight), up)
     tree = [(int(p), i) for i, p in enumerate(body_parent) if p >= 0]
     constraints = tuple(_constraint(fits, bodies, tree, p, i, skel, joints) for p, i in tree)
     disabled = tuple(sorted({(min(a, b), max(a, b)) for a, b in edges}))
@@ -195,16 +196,18 @@ def _own_volumes(fits: list[Fit], seed: int) -> F64:
     return out
 
 
-def _density(own: F64, options: PipelineOptions, mesh_vol: float) -> float:
+def _density(own: F64, options: PipelineOptions, mesh_vol: float, closed: bool) -> float:
     """kg/m^3 of the bodies: options.density; else options.total_mass over the bodies' union
     volume; else a total of DEFAULT_DENSITY x the mesh volume (the bodies' union is larger
-    than the mesh, 1.5-2x, so water density on the bodies would overweigh the model)."""
+    than the mesh, 1.5-2x, so water density on the bodies would overweigh the model). A
+    closed mesh's volume is exact and always used; an open one's only when plausible."""
     union = max(float(own.sum()), EPS)
     if options.density is not None:
         return float(options.density)
     if options.total_mass is not None:
         return float(options.total_mass) / union
-    volume = mesh_vol if MESH_VOLUME_SANE * union <= mesh_vol <= union else union
+    plausible = MESH_VOLUME_SANE * union <= mesh_vol <= union
+    volume = mesh_vol if (closed and mesh_vol > EPS) or plausible else union
     return DEFAULT_DENSITY * volume / union
 
 
@@ -229,11 +232,11 @@ def _quat(axes: F64) -> F64:
 
 
 def _make_bodies(fits: list[Fit], joints: list[int], skel: Skeleton, options: PipelineOptions,
-                 body_volume_hint: float,
+                 body_volume_hint: float, closed: bool,
                  up: F64) -> tuple[list[Body], tuple[float, float], ContactFriction]:
     """The bodies, the model's span along up and its model-wide contact friction."""
     own = _own_volumes(fits, options.seed)
-    rho = _density(own, options, body_volume_hint)
+    rho = _density(own, options, body_volume_hint, closed)
     finished = [f.shape.finish(f.size) for f in fits]
     quats = [_quat(f.axes) for f in fits]
     axes = [np.asarray(Rotation.from_quat(q).as_matrix(), np.float64) for q in quats]

@@ -80,3 +80,19 @@ def test_camel_rigs_the_same_in_file_units_and_in_metres() -> None:
         assert np.allclose(np.asarray(a.size) * scale, b.size, rtol=1e-6)
         assert np.allclose(np.asarray(a.position) * scale, b.position, rtol=0, atol=1e-7)
     assert raw.ragdoll.diagnostics["coverage"] == pytest.approx(metres.ragdoll.diagnostics["coverage"])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("name", ["elephant.obj", "armadillo_low.obj", "knight_low.off"])
+def test_a_closed_models_default_mass_is_water_times_its_volume_for_any_seed(
+        name: str, seed: int) -> None:
+    """However its bodies came out (the seed changes the fits' samples), a watertight
+    model weighs 1000 kg/m^3 times its enclosed volume."""
+    require_shared_models()
+    path = SHARED_MODELS / name
+    res = run_pipeline(MeshSource(path.read_bytes(), path.suffix.lstrip(".")),
+                       PipelineOptions(seed=seed, physics_preview=False))
+    assert res.mesh.watertight
+    volume = trimesh.Trimesh(res.mesh.vertices, res.mesh.faces, process=False).volume
+    total = sum(b.mass for b in res.ragdoll.bodies)
+    assert total == pytest.approx(1000.0 * volume, rel=1e-6)
