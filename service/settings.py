@@ -133,6 +133,11 @@ class Settings(BaseSettings):
         "half the machine's memory per worker process, clamped to 2-8 GiB.",
     )
     cpu_limit_s: float = Field(600.0, gt=0, description="CPU-time cap of each job's pipeline process.")
+    worker_blas_threads: int | None = Field(
+        1, ge=1,
+        description="Threads of each BLAS/OpenMP pool in a job's pipeline process; unset = the "
+        "libraries' default (one per core), slower for the pipeline's small products on a busy machine.",
+    )
     lease_s: float = Field(
         15.0, gt=0,
         description="A running job's claim lease, renewed by its worker; an expired claim is requeued.",

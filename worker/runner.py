@@ -129,7 +129,8 @@ def _pid_alive(pid: int) -> bool:
 
 def limits_of(settings: Settings) -> Limits:
     """The pipeline process's resource caps from the settings."""
-    return Limits(memory_bytes=settings.memory_limit_bytes, cpu_s=settings.cpu_limit_s)
+    return Limits(memory_bytes=settings.memory_limit_bytes, cpu_s=settings.cpu_limit_s,
+                  blas_threads=settings.worker_blas_threads)
 
 
 def capped_options(options: PipelineOptions, settings: Settings) -> PipelineOptions:

@@ -1,7 +1,9 @@
 """Run one pipeline in a forked child process under resource limits.
 
 The calling (pool) process forks. The child caps its own address space (``RLIMIT_AS``) and
-CPU time (``RLIMIT_CPU``), dies with its parent (``PR_SET_PDEATHSIG``), runs the pipeline
+CPU time (``RLIMIT_CPU``) and its BLAS/OpenMP thread pools (threadpoolctl: a job's small
+matrix products are slower, not faster, with a thread per core on a machine that runs other
+jobs), dies with its parent (``PR_SET_PDEATHSIG``), runs the pipeline
 and sends back progress, then either the artifacts or a typed error record, over a pipe.
 The parent waits on the pipe, calls ``watch`` every ``poll_s`` (which may raise to stop the
 run: cancel, superseded claim) and SIGKILLs the child on any exception, so a cancel is a
@@ -26,6 +28,8 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
+
+from threadpoolctl import threadpool_limits
 
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.pipeline.options import PipelineOptions
@@ -67,10 +71,12 @@ _MEMORY_MARKERS = ("bad_alloc", "unable to allocate", "cannot allocate memory",
 
 @dataclass(frozen=True, slots=True)
 class Limits:
-    """Per-run caps: address space in bytes (RLIMIT_AS) and CPU seconds (RLIMIT_CPU)."""
+    """Per-run caps: address space in bytes (RLIMIT_AS), CPU seconds (RLIMIT_CPU) and the
+    threads of each BLAS/OpenMP pool (None: the libraries' own default)."""
 
     memory_bytes: int | None = None
     cpu_s: float | None = None
+    blas_threads: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -359,6 +365,8 @@ def _child_main(fd: int, parent: int, data: bytes, file_type: str, options: Pipe
     stage: list[str | None] = [None]
     try:
         _apply_limits(limits)
+        if limits.blas_threads is not None:  # for the rest of the child's life
+            threadpool_limits(limits=limits.blas_threads)
         hook = _progress_hook(channel, stage, stage_delay_s)
         result = run_pipeline(MeshSource(data, file_type), options, progress=hook)
         del data

@@ -8,19 +8,24 @@ and runs the next job. The child is a fork of this process, so a monkeypatched
 from __future__ import annotations
 
 import faulthandler
+import json
 import os
 import signal
 import time
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
 from service_stack import sample_bytes, wait_for
+from threadpoolctl import threadpool_info
 
 from autoragdoll.pipeline.errors import DegenerateMesh
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.service.problems import problem_type
+from autoragdoll.service.settings import Settings
 from autoragdoll.worker import sandbox
+from autoragdoll.worker.runner import limits_of
 from autoragdoll.worker.sandbox import ChildFailed, Limits, Progress, run_isolated
 
 MESH = sample_bytes("humanoid", segments=8)
@@ -282,3 +287,27 @@ def test_the_128_mb_obj_of_face_lines_fails_in_a_small_cap() -> None:
     err = failure(data=data, limits=Limits(memory_bytes=vm_size() + 256 * MIB))
     assert err.record["code"] == "mesh-too-large", err.record
     assert err.usage.peak_rss_bytes < vm_size() + 256 * MIB
+
+
+def test_the_child_caps_its_blas_and_openmp_threads(monkeypatch: pytest.MonkeyPatch,
+                                                    tmp_path: Any) -> None:
+    """Limits.blas_threads caps every thread pool the child has loaded (numpy's BLAS at
+    least), from AUTORAGDOLL_WORKER_BLAS_THREADS (default 1); unset leaves the libraries'
+    own counts, and the calling process keeps its pools either way."""
+    def pools(*_: Any, progress: Any = None, **__: Any) -> SimpleNamespace:
+        info = json.dumps(threadpool_info()).encode()
+        return SimpleNamespace(artifacts={"pools.json": info}, timings={"total": 0.0})
+
+    monkeypatch.setattr(sandbox, "run_pipeline", pools)
+    before = threadpool_info()
+    assert any(p["user_api"] == "blas" for p in before)
+    capped = json.loads(run(limits=Limits(blas_threads=1)).artifacts["pools.json"])
+    assert {p["filepath"] for p in capped} >= {p["filepath"] for p in before}
+    assert all(p["num_threads"] == 1 for p in capped), capped
+    free = json.loads(run(limits=Limits()).artifacts["pools.json"])
+    own = {p["filepath"]: p["num_threads"] for p in before}
+    assert all(p["num_threads"] == own[p["filepath"]] for p in free if p["filepath"] in own)
+    assert threadpool_info() == before
+    assert limits_of(Settings(data_dir=tmp_path)).blas_threads == 1
+    monkeypatch.setenv("AUTORAGDOLL_WORKER_BLAS_THREADS", "3")
+    assert limits_of(Settings(data_dir=tmp_path)).blas_threads == 3
