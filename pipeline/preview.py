@@ -67,8 +67,18 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     rots = np.zeros((frames, len(ids), 3, 3))
     origins = np.zeros((frames, len(ids), 3))
     steps = 0
+    dt = float(model.opt.timestep)
     for f, t in enumerate(times):
-        while data.time < t - 0.5 * model.opt.timestep:
+        # The steps up to frame f in one call: its clock advances as MuJoCo's does (time +=
+        # timestep a step), so the frames see the same states as stepping one at a time.
+        clock, n = float(data.time), 0
+        while clock < t - 0.5 * dt:
+            clock += dt
+            n += 1
+        if n:
+            mujoco.mj_step(model, data, n)
+            steps += n
+        while data.time < t - 0.5 * dt:  # never taken while the clocks agree
             mujoco.mj_step(model, data)
             steps += 1
         rots[f] = data.xmat[ids].reshape(-1, 3, 3)
