@@ -44,7 +44,7 @@ PARALLEL_EPS = 1e-9
 DIRECTION_CHUNK = 32  # directions rasterised per batch (bounds memory)
 UPRIGHT_COS = 0.3  # front_view: only for views within ~73 degrees of horizontal
 FRONT_UPRIGHT = 0.8  # front_view: a standing figure is at least this tall against its length
-FRONT_SAME_COS = 0.94  # front_view: a view within ~20 degrees of the current one is the same
+FRONT_SAME_COS = 0.9994  # front_view: a view within 2 degrees of the current one is the same
 
 
 def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:

@@ -144,3 +144,23 @@ def test_only_rigged_faces_choose_the_view() -> None:
     p = projection.run(mesh, options=OPTS)
     assert abs(p.basis[2] @ Z) > _cos_deg(3.0)
     assert p.points.shape == (len(v), 2) and p.depth.shape == (len(v),)
+
+
+@pytest.mark.parametrize("turn_deg", [5.0, 9.0, 15.0])
+def test_a_standing_figure_seen_a_few_degrees_off_its_front_gets_the_front_view(
+        turn_deg: float) -> None:
+    """Near-tied areas can leave the chosen view some degrees off a symmetric figure's
+    front, where its legs no longer stand apart cleanly; the second look is the exact front
+    view (along the thinnest horizontal direction) even for a small turn."""
+    mesh = samples.to_mesh(samples.make("humanoid"))
+    front = projection.run(mesh, options=PipelineOptions())
+    rot = Rotation.from_rotvec(np.deg2rad(turn_deg) * np.asarray(mesh.up)).as_matrix()
+    basis = front.basis @ rot.T
+    v = np.asarray(mesh.vertices)
+    turned = Projection(basis=frozen_array(basis), points=frozen_array(v @ basis[:2].T),
+                        depth=frozen_array(v @ basis[2]), area=front.area,
+                        pca_area=front.pca_area)
+    second = projection.front_view(mesh, turned, options=PipelineOptions())
+    assert second is not None
+    assert abs(float(second.basis[2] @ front.basis[2])) > _cos_deg(1.0)
+    assert projection.front_view(mesh, front, options=PipelineOptions()) is None
