@@ -2,7 +2,8 @@
 
 Input is the curve skeleton of a figure whose torso the chordal axis rebuilt
 (:mod:`autoragdoll.pipeline.biped`: roles pelvis, chest, neck, head, two feet). Joints go
-where riggers put them: hips at the pelvis and the legs' roots, spine joints evenly spaced
+where riggers put them: hips at the pelvis and the legs' roots (inside the pelvis, above the
+crotch where the axis's legs part), spine joints evenly spaced
 from the hips to the neck, shoulders and upper arms at the arms' roots, elbows and knees at
 the limb's bend (else at the anthropometric share of the limb, Drillis & Contini), wrists at
 the narrowing where the hand begins, ankles where the foot widens out of the shin. The
@@ -18,6 +19,7 @@ from typing import Any
 import networkx as nx
 import numpy as np
 
+from autoragdoll.pipeline.geometry import rigged_faces
 from autoragdoll.pipeline.results import F64, ChordalAxis, CurveSkeleton, Mesh
 
 # Shares of a limb's arc length (root -> tip) where a bend may be taken as its middle joint.
@@ -49,6 +51,9 @@ HANGING_MIN = 0.34  # an arm whose upper part points down more than 20 degrees i
 ARM_PROBE = (0.1, 0.3)  # ...its upper part's line: through these shares of the arm
 SHOULDER_RISE = 0.3  # a held-down arm's upper arm at this share of the way chest -> neck
 SHOULDER_INSET = 0.6  # ...no nearer the spine than this many torso half widths
+LEG_PROBE = (0.1, 0.3)  # a leg's upper line: through these shares of the leg
+HIP_ABOVE_CROTCH = 0.5  # hip joints this many thigh radii above the crotch
+HIP_RISE_MAX = 2.0  # a hip joint rises above the axis's leg root by at most this many thigh radii
 
 REQUIRED = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
             "rightUpperLeg", "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm",
@@ -162,6 +167,9 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     lateral = unit(lateral + arm_lat)
     across = unit(np.cross(up, lateral))  # forward up to sign
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
+    crotch = _crotch_height(mesh, legs, float(spine.points[0] @ up), up)
+    if crotch is not None:
+        legs = [_raised_hip(lg, crotch, up) for lg in legs]
     placed = [_place_leg(lg, verts, up, across, ground, height, leg_r) for lg in legs]
     forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
     left = unit(np.cross(up, forward))
@@ -276,6 +284,70 @@ def _place_leg(leg: LimbPath, verts: F64, up: F64, across: F64, ground: float, h
     return _Leg(thigh, knee, ankle, tip, below)
 
 
+def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, up: F64) -> float | None:
+    """Height of the torso's underside between the legs: the highest surface crossing of the
+    vertical line midway between the legs' roots below the pelvis node, where the axis's
+    legs part; None when nothing is there."""
+    roots = [lg.after_root() for lg in legs]
+    mid = 0.5 * (roots[0].points[0] + roots[1].points[0])
+    hits = _vertical_hits(np.asarray(mesh.vertices, np.float64), rigged_faces(mesh), mid, up)
+    hits = hits[hits <= pelvis_h]
+    return float(hits.max()) if len(hits) else None
+
+
+def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> F64:
+    """Heights where the vertical line through ``through`` crosses the faces."""
+    if len(faces) == 0:
+        return np.zeros(0)
+    e1 = unit(np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0]))
+    e2 = np.cross(up, e1)
+    flat = (verts - through) @ np.stack([e1, e2]).T  # (n, 2) horizontal offsets
+    a, b, c = flat[faces[:, 0]], flat[faces[:, 1]], flat[faces[:, 2]]
+    # barycentric coordinates of the origin in each face's horizontal projection
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ok = np.abs(det) > 1e-30
+    safe = np.where(ok, det, 1.0)
+    u = (-a[:, 0] * (c[:, 1] - a[:, 1]) + a[:, 1] * (c[:, 0] - a[:, 0])) / safe
+    v = (-a[:, 1] * (b[:, 0] - a[:, 0]) + a[:, 0] * (b[:, 1] - a[:, 1])) / safe
+    inside = ok & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0)
+    h = verts @ up
+    f = faces[inside]
+    return np.asarray((1.0 - u[inside] - v[inside]) * h[f[:, 0]] + u[inside] * h[f[:, 1]]
+                      + v[inside] * h[f[:, 2]], np.float64)
+
+
+def _thigh_radius(limb: LimbPath) -> float:
+    """The leg's axis radius over its upper part (LEG_PROBE)."""
+    arc = limb.arc
+    sel = (arc >= LEG_PROBE[0] * arc[-1]) & (arc <= LEG_PROBE[1] * arc[-1])
+    return float(np.median(limb.radius[sel] if sel.any() else limb.radius))
+
+
+def _raised_hip(leg: LimbPath, crotch: float, up: F64) -> LimbPath:
+    """The hip joint sits inside the pelvis, HIP_ABOVE_CROTCH thigh radii above the crotch,
+    where the axis (whose legs part at the crotch) may have no node: a leg root lower than
+    that is prolonged up the thigh's line (at most HIP_RISE_MAX thigh radii). ``leg`` runs
+    pelvis -> foot."""
+    limb = leg.after_root()
+    r_top = _thigh_radius(limb)
+    rise = crotch + HIP_ABOVE_CROTCH * r_top - float(limb.points[0] @ up)
+    length = float(limb.arc[-1])
+    p0, p1 = limb.at(LEG_PROBE[0] * length), limb.at(LEG_PROBE[1] * length)
+    d = unit(p0 - p1)  # up the thigh
+    climb = float(d @ up)
+    if rise <= 0.0 or climb <= 0.3 or length <= 0.0:
+        return leg
+    rise = min(rise, HIP_RISE_MAX * r_top)
+    top = p0 + (float(limb.points[0] @ up) + rise - float(p0 @ up)) / climb * d
+    rest = limb.arc > LEG_PROBE[0] * length
+    joined = LimbPath(np.vstack([top, p0, limb.points[rest]]),
+                      np.concatenate([limb.radius[:1], limb.radius[:1], limb.radius[rest]]),
+                      limb.branches, limb.nodes, [0])
+    return LimbPath(np.vstack([leg.points[:1], joined.points]),
+                    np.concatenate([leg.radius[:1], joined.radius]), leg.branches, leg.nodes,
+                    [0, 1])
+
+
 def _ankle_height(foot_v: F64, up: F64, across: F64, ground: float, height: float) -> float:
     """Height above the ground where the foot widens out of the shin: the top of the highest
     horizontal slice (in ANKLE_RANGE) that is FOOT_WIDEN x longer front to back than the
@@ -323,17 +395,24 @@ def _arc_at(path: LimbPath, p: F64) -> float:
 
 def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
     """The middle joint between arc lengths s0 and s1: the sharpest bend in BEND_WINDOW when
-    it turns more than BEND_MIN_DEG, else the point at ``share`` of the way."""
+    it turns more than BEND_MIN_DEG, else the point at ``share`` of the way. The turn is
+    measured on the path with single-point spikes removed (a three-point median), so one
+    stray axis point is no bend."""
     arc = path.arc
     span = s1 - s0
     if span <= 0:
         return path.at(s0)
+    smooth = despiked(path).points
+
+    def at(s: float) -> F64:  # the despiked path, by the path's own arc length
+        return np.array([np.interp(s, arc, smooth[:, k]) for k in range(3)])
+
     win = np.flatnonzero((arc >= s0 + BEND_WINDOW[0] * span) & (arc <= s0 + BEND_WINDOW[1] * span))
     best, best_turn = None, np.deg2rad(BEND_MIN_DEG)
     for i in win:
-        a = path.at(arc[i] - BEND_SPAN * span)
-        b = path.at(arc[i] + BEND_SPAN * span)
-        u, v = path.points[i] - a, b - path.points[i]
+        a = at(arc[i] - BEND_SPAN * span)
+        b = at(arc[i] + BEND_SPAN * span)
+        u, v = smooth[i] - a, b - smooth[i]
         nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
         if nu < 1e-12 or nv < 1e-12:
             continue
@@ -341,8 +420,19 @@ def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
         if turn > best_turn:
             best, best_turn = i, turn
     if best is not None:
-        return np.asarray(path.points[best], np.float64)
+        return np.asarray(smooth[best], np.float64)
     return path.at(s0 + share * span)
+
+
+def despiked(path: LimbPath) -> LimbPath:
+    """``path`` with each interior point replaced by the per-axis median of it and its two
+    neighbours (the ends stay)."""
+    pts = path.points
+    if len(pts) < 3:
+        return path
+    out = pts.copy()
+    out[1:-1] = np.median(np.stack([pts[:-2], pts[1:-1], pts[2:]]), axis=0)
+    return LimbPath(out, path.radius, path.branches, path.nodes, path.node_index)
 
 
 def _place_arm(arm: LimbPath, chest: F64, neck: F64, half_width: float, up: F64,
@@ -467,7 +557,9 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
     """Template joints in parent-first order, with the branches each limb claims."""
     pos: dict[str, F64] = {}
     length = float(spine.arc[-1])
-    pos["hips"] = spine.points[0]
+    thighs = float(np.mean([lg.thigh @ up for lg in placed]))
+    # the pelvis joint sits between the legs' roots, never below them
+    pos["hips"] = spine.points[0] + max(0.0, thighs - float(spine.points[0] @ up)) * up
     pos["spine"] = spine.at(SPINE_SHARES[0] * length)
     pos["chest"] = spine.at(SPINE_SHARES[1] * length)
     pos["neck"] = spine.points[-1]

@@ -91,6 +91,33 @@ def test_biped_joints_sit_at_the_figures_anatomy() -> None:
     assert max(s) < 1.2 * min(s)
 
 
+def test_hip_joints_rise_from_the_crotch_into_the_pelvis() -> None:
+    """The axis's legs part at the crotch; the hip joints sit inside the pelvis above it, at
+    the sample's true hips (0.90 m; the crotch is about 0.85 m), with the pelvis joint
+    between them, never below."""
+    res = _run("humanoid")
+    truth = samples.make("humanoid").joints
+    for bone, joint in (("leftUpperLeg", "hip_l"), ("rightUpperLeg", "hip_r")):
+        assert np.linalg.norm(_joint(res, bone) - np.array(truth[joint])) < 0.02, bone
+    assert _joint(res, "hips")[1] >= _joint(res, "leftUpperLeg")[1] - 1e-9
+
+
+def test_one_stray_axis_point_is_no_bend() -> None:
+    """A straight limb whose axis has one point knocked sideways gets its middle joint at
+    the share, not at the stray point."""
+    from autoragdoll.pipeline.biped_template import LimbPath, middle
+
+    pts = np.stack([np.zeros(21), np.linspace(1.0, 0.0, 21), np.zeros(21)], axis=1)
+    pts[13, 0] = 0.15  # 0.65 of the way down, kicked out by 1.5 point spacings
+    path = LimbPath(pts, np.full(21, 0.05), [0], [0, 1], [0, 20])
+    knee = middle(path, 0.0, float(path.arc[-1]), 0.5)
+    assert np.allclose(knee, path.at(0.5 * float(path.arc[-1])))  # the share, not the stray point
+    bent = pts.copy()
+    bent[10:, 0] = 0.6 * (bent[10, 1] - bent[10:, 1])  # a real knee bend, 31 degrees
+    bent_knee = middle(LimbPath(bent, np.full(21, 0.05), [0], [0, 1], [0, 20]), 0.0,
+                       float(np.linalg.norm(np.diff(bent, axis=0), axis=1).sum()), 0.5)
+    assert np.allclose(bent_knee, bent[10], atol=1e-9)
+
 def test_forward_and_the_characters_own_left() -> None:
     """The sample faces +Z (toes ahead) with its *_l limbs at +x: left is up x forward."""
     res = _run("humanoid")
