@@ -31,7 +31,7 @@ from autoragdoll.pipeline.results import (
 )
 
 STAGE = "refinement"
-SPLIT_SHARE = 0.4  # share of a leaf branch's points seeing two intervals to split it
+SPLIT_SHARE = 0.3  # share of a leaf branch's points seeing two intervals to split it
 GAP_SHARE = 0.15  # a gap must exceed this share of the first interval to count
 SECOND_NEIGHBOURS = 4  # the report's four nearest neighbours
 # Concave hull of a branch's second projection: shapely's ratio, the longest hull edge kept as a

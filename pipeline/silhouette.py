@@ -7,8 +7,12 @@ planar arrangement; a cell belongs to the outline iff a projected face covers it
 point. ``alpha`` is the 2014 report's optimal alpha shape (CGAL convention: alpha is the
 squared radius) on area-uniform surface samples.
 
-Every polygon of the outline is kept (floating props give a MultiPolygon); polygons and
-holes smaller than SLIVER_SHARE of the total area are dropped.
+Every polygon of the outline is kept (floating props give a MultiPolygon); polygons
+smaller than SLIVER_SHARE of the total area are dropped, and holes smaller than HOLE_SHARE
+are filled. A gap between limbs worth a loop in the axis (hands on hips, a cup's handle, a
+chair's back) is larger; the thin slivers a side view leaves between a four-legged animal's
+near and far legs are not, and the axis would loop around them instead of running down to
+the feet.
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from autoragdoll.pipeline.results import Mesh, Projection, Silhouette, frozen_ar
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
-SLIVER_SHARE = 1e-4  # polygons / holes below this share of the outline area are dropped
+SLIVER_SHARE = 1e-4  # polygons below this share of the outline area are dropped
+HOLE_SHARE = 5e-3  # holes below this share of the outline area are filled
 DEGENERATE_SHARE = 1e-6  # outline area below this share of the squared extent is degenerate
 FACE_AREA_EPS = 1e-14  # projected faces below this share of the squared extent are edge-on
 NEAR_VERTICES = 4  # nearest vertices whose faces are tried first for a cell probe
@@ -260,7 +265,8 @@ def _alpha_ok(dt: Delaunay, keep: NDArray[np.bool_]) -> bool:
 
 
 def _clean(geom: shapely.Geometry, extent: float) -> shapely.Geometry:
-    """Valid polygons only, without slivers; raises on a (near) zero-area outline."""
+    """Valid polygons only, without slivers or small holes; raises on a (near) zero-area
+    outline."""
     geom = shapely.make_valid(geom)
     polys = [p for p in shapely.get_parts(geom) if isinstance(p, shapely.Polygon)]
     total = sum(p.area for p in polys)
@@ -268,9 +274,9 @@ def _clean(geom: shapely.Geometry, extent: float) -> shapely.Geometry:
         raise DegenerateSilhouette(
             f"outline area {total:.3g} is below {DEGENERATE_SHARE:g} of the squared extent "
             f"{extent:.3g}", stage=STAGE)
-    tol = SLIVER_SHARE * total
+    tol, hole_tol = SLIVER_SHARE * total, HOLE_SHARE * total
     kept = [
-        shapely.Polygon(p.exterior, [h for h in p.interiors if shapely.Polygon(h).area > tol])
+        shapely.Polygon(p.exterior, [h for h in p.interiors if shapely.Polygon(h).area > hole_tol])
         for p in polys if p.area > tol
     ]
     kept.sort(key=lambda p: -p.area)

@@ -135,6 +135,20 @@ def test_slivers_are_dropped() -> None:
     assert len(sil.rings) == 1 and abs(sil.area - 1.0) < 1e-9
 
 
+def test_thin_holes_are_filled_and_gaps_between_limbs_kept() -> None:
+    """Two bars side by side, parted by a sliver (0.3% of the outline), show no
+    hole; the same bars 0.3 apart (a gap between limbs, 27%) keep theirs."""
+    def frame(gap: float) -> Mesh:
+        bars = [trimesh.creation.box(extents=(0.3, 3.0, 0.3)).apply_translation((x, 0.0, 0.0))
+                for x in (-0.15 - gap / 2, 0.15 + gap / 2)]
+        caps = [trimesh.creation.box(extents=(0.6 + gap, 0.3, 0.3)).apply_translation((0, y, 0))
+                for y in (-1.35, 1.35)]
+        return make_mesh(trimesh.util.concatenate(bars + caps))
+    for gap, holes in ((0.002, 0), (0.3, 1)):
+        mesh = frame(gap)
+        sil = silhouette.run(mesh, view_along_z(mesh), options=CONTOUR)
+        assert int(np.sum(sil.ring_is_hole)) == holes, gap
+
 @pytest.mark.parametrize("method", [CONTOUR, ALPHA])
 def test_edge_on_flat_mesh_raises(method: PipelineOptions) -> None:
     square = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], [[0, 1, 2], [0, 2, 3]])
