@@ -102,6 +102,17 @@ def run_pipeline(
             )
         if axis2.diagnostics["humanoid"]:
             proj, sil, tri, axis = front, sil2, tri2, axis2
+    side = None if axis.diagnostics["humanoid"] else projection.side_view(mesh, proj, options=opts)
+    if side is not None:  # a long body seen nearly from its side: look from exactly its side
+        with timer.stage("silhouette"):
+            sil = silhouette.run(mesh, side, options=opts)
+        with timer.stage("triangulation"):
+            tri = triangulation.run(sil, options=opts)
+        with timer.stage("chordal_axis"):
+            axis = chordal_axis.run(
+                tri, sil, up_alignment=float(abs(mesh.up @ side.basis[1])), options=opts
+            )
+        proj = side
     if opts.lifting == "raycast":
         with timer.stage("refinement"):
             surface = RigSurface.build(mesh)  # one ray index (BVH) for every ray-casting stage

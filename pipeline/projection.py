@@ -6,6 +6,10 @@ followed by local refinement, maximises the projected area estimated by rasteris
 uniform surface samples on an occupancy grid of fixed cell size. All search directions
 live in a frame built from the mesh itself (up axis, PCA, skewness), so a rotated, scaled
 or translated mesh gets the corresponding view.
+
+Two second looks, run by the orchestrator after the chordal axis: :func:`front_view` (a
+standing figure not seen as a biped, from its thinnest horizontal direction: its front) and
+:func:`side_view` (a body longer than tall seen nearly from its side, from exactly its side).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from autoragdoll.pipeline import geometry
 from autoragdoll.pipeline.errors import DegenerateMesh, EmptyMesh
@@ -41,10 +46,15 @@ SNAP_TOLERANCE = 0.10  # accept a snapped view losing at most this share of area
 TOP_VIEW_COS = np.cos(np.deg2rad(45.0))  # |d.up| above this: seen from above
 SKEW_MIN = 0.05  # standardised third moment below this: no preferred side
 PARALLEL_EPS = 1e-9
+TINY_AREA = 1e-300
 DIRECTION_CHUNK = 32  # directions rasterised per batch (bounds memory)
 UPRIGHT_COS = 0.3  # front_view: only for views within ~73 degrees of horizontal
 FRONT_UPRIGHT = 0.8  # front_view: a standing figure is at least this tall against its length
 FRONT_SAME_COS = 0.9994  # front_view: a view within 2 degrees of the current one is the same
+SIDE_LONG = 1.0  # side_view: a body at least this many times longer than tall...
+SIDE_SNAP_ANGLE = np.deg2rad(25.0)  # ...seen within this of its side is seen exactly from it
+FEET_ZONE = 0.05  # side_view: surface this low (share of the height) is where a body stands
+FEET_CELLS = 48  # ...rasterised on this many cells across its longest horizontal extent
 
 
 def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
@@ -107,6 +117,63 @@ def front_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> 
         depth=frozen_array(v @ basis[2], np.float64),
         area=current.area, pca_area=current.pca_area, candidates_tried=current.candidates_tried + 1,
     )
+
+
+def side_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> Projection | None:
+    """The view along the thinnest horizontal direction of a body longer than tall that is
+    seen within SIDE_SNAP_ANGLE of it (and not within 2 degrees), if it loses at most
+    SNAP_TOLERANCE of the area; else None. Near-tied areas leave the search up to 20 degrees
+    off a four-legged animal's side, and where it lands decides whether the near and far
+    legs overlap (and the lifting splits them) or half part (and the axis loses feet)."""
+    verts, faces = rigged_faces(mesh)
+    up = _unit(np.asarray(mesh.up, np.float64))
+    d = np.asarray(current.basis[2], np.float64)
+    if abs(float(d @ up)) > 1.0 - UPRIGHT_COS or len(faces) == 0:
+        return None
+    tri = verts[faces]
+    centres, weights = _centres(tri)
+    pts = _surface_samples(tri, weights, _diameter(centres), np.random.default_rng(options.seed))
+    flat = pts - np.outer(pts @ up, up)
+    flat = flat - flat.mean(axis=0)
+    _, vecs = np.linalg.eigh(flat.T @ flat)
+    horizontal = [vecs[:, k] for k in range(3) if abs(float(vecs[:, k] @ up)) < 0.5]
+    if len(horizontal) < 2:
+        return None
+    thin, long = horizontal[0], horizontal[-1]
+    if float(np.ptp(flat @ long)) < SIDE_LONG * float(np.ptp(pts @ up)):
+        return None
+    if _feet(flat @ np.stack([long, thin]).T, pts @ up) < 2:  # a cup on its base, a teapot
+        return None
+    c = float(thin @ d)
+    if abs(c) < np.cos(SIDE_SNAP_ANGLE) or abs(c) > FRONT_SAME_COS:
+        return None
+    target = _unit(thin - float(thin @ up) * up) * np.sign(c)
+    grid = _Raster(pts, GRID_CELLS, _mesh_frame(_pca(centres, weights)[1], up, pts))
+    now, snapped = (float(a) for a in grid.areas(np.stack([d, target])))
+    if snapped < (1.0 - SNAP_TOLERANCE) * now:
+        return None
+    basis = _basis(_orient(target, up, pts), up, pts)
+    v = np.asarray(mesh.vertices, np.float64)
+    return Projection(
+        basis=frozen_array(basis, np.float64),
+        points=frozen_array(v @ basis[:2].T, np.float64),
+        depth=frozen_array(v @ basis[2], np.float64),
+        area=current.area * snapped / max(now, TINY_AREA), pca_area=current.pca_area,
+        candidates_tried=current.candidates_tried + 2,
+    )
+
+
+def _feet(ground_xy: F64, heights: F64) -> int:
+    """Separate patches on which the samples stand: the connected components (8-neighbour)
+    of the FEET_CELLS grid cells holding the samples within FEET_ZONE of the lowest."""
+    low = heights <= heights.min() + FEET_ZONE * max(float(np.ptp(heights)), TINY_AREA)
+    xy = ground_xy[low]
+    cell = max(float(np.ptp(ground_xy, axis=0).max()), TINY_AREA) / FEET_CELLS
+    ij = np.floor((xy - ground_xy.min(axis=0)) / cell).astype(np.int64)
+    grid = np.zeros(tuple(ij.max(axis=0) + 1), bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    _, count = ndimage.label(grid, structure=np.ones((3, 3), bool))
+    return int(count)
 
 
 def rigged_faces(mesh: Mesh) -> tuple[F64, NDArray[np.int64]]:

@@ -164,3 +164,38 @@ def test_a_standing_figure_seen_a_few_degrees_off_its_front_gets_the_front_view(
     assert second is not None
     assert abs(float(second.basis[2] @ front.basis[2])) > _cos_deg(1.0)
     assert projection.front_view(mesh, front, options=PipelineOptions()) is None
+
+
+@pytest.mark.parametrize("turn_deg", [3.0, 6.0, 9.0])
+def test_a_long_body_seen_a_few_degrees_off_its_side_gets_the_side_view(turn_deg: float) -> None:
+    """A four-legged body seen some degrees off its side gets the exact side view (along its
+    thinnest horizontal direction, +-Z for the sample), from either side; a view already
+    there, one far off it (40 degrees), one whose area the side view would cut by more than
+    a tenth (the sample's legs part at 12 degrees) and a standing figure get no second look."""
+    mesh = samples.to_mesh(samples.make("quadruped"))
+
+    def seen(deg: float, body: Mesh = mesh) -> Projection:
+        d = Rotation.from_rotvec(np.deg2rad(deg) * Y).as_matrix() @ Z
+        basis = np.stack([np.cross(Y, d), Y, d])
+        v = np.asarray(body.vertices)
+        return Projection(basis=frozen_array(basis), points=frozen_array(v @ basis[:2].T),
+                          depth=frozen_array(v @ basis[2]), area=1.0, pca_area=1.0)
+
+    for sign in (1.0, -1.0):
+        side = projection.side_view(mesh, seen(sign * turn_deg), options=PipelineOptions())
+        assert side is not None
+        assert abs(float(side.basis[2] @ Z)) > _cos_deg(1.0)
+    assert projection.side_view(mesh, seen(0.5), options=PipelineOptions()) is None
+    assert projection.side_view(mesh, seen(40.0), options=PipelineOptions()) is None
+    assert projection.side_view(mesh, seen(12.0), options=PipelineOptions()) is None
+    standing = samples.to_mesh(samples.make("humanoid"))
+    assert projection.side_view(standing, projection.run(standing, options=OPTS),
+                                options=PipelineOptions()) is None
+    # a long body on one base (a cup, a teapot, a brick) stands on no separate feet
+    brick = trimesh.creation.box(extents=(1.94, 1.45, 0.47))
+    bv = np.asarray(brick.vertices)
+    on_base = Mesh(vertices=frozen_array(bv), faces=frozen_array(brick.faces, np.int64),
+                   normals=frozen_array(np.zeros_like(bv)), uv=None, color=None,
+                   component=frozen_array(np.zeros(len(bv), np.int64)),
+                   rig_mask=frozen_array(np.ones(len(bv), bool)), up=frozen_array(Y))
+    assert projection.side_view(on_base, seen(6.0, on_base), options=PipelineOptions()) is None
