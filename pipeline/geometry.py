@@ -299,14 +299,41 @@ class RigSurface:
         return np.asarray(hit) >= 0
 
     def contains(self, points: F64) -> BoolA:
-        """(p,) True for points inside the rigged surface (ray parity)."""
-        if self.empty or len(points) == 0:
-            return np.zeros(len(points), bool)
-        from trimesh.ray.ray_util import contains_points
+        """(p,) True for points inside the rigged surface, by ray parity.
 
-        return np.asarray(contains_points(self.mesh.ray, np.asarray(points, np.float64)), bool)
+        Each point casts a ray both ways along CONTAINS_DIRECTIONS in turn, until the two
+        parities agree or one way meets nothing (free space); a point no direction settles
+        takes the majority of its forward parities. Fixed directions make the answer the
+        same on every run, also on open meshes (trimesh's ``contains_points`` retries such
+        points along a random direction).
+        """
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        out = np.zeros(len(pts), bool)
+        if self.empty or len(pts) == 0:
+            return out
+        lo, hi = self.mesh.bounds
+        todo = np.flatnonzero(((pts >= lo) & (pts <= hi)).all(axis=1))
+        votes = np.zeros(len(pts), np.int64)
+        for d in CONTAINS_DIRECTIONS:
+            if len(todo) == 0:
+                break
+            n = len(todo)
+            dirs = np.broadcast_to(d, (n, 3))
+            ray, _ = self.all_hits(np.vstack([pts[todo], pts[todo]]), np.vstack([dirs, -dirs]))
+            hits = np.bincount(ray, minlength=2 * n).reshape(2, n)
+            odd = hits % 2 == 1
+            settled = (odd[0] == odd[1]) | (hits == 0).any(axis=0)
+            out[todo[settled]] = odd[0][settled] & (hits[:, settled] > 0).all(axis=0)
+            votes[todo] += np.where(odd[0], 1, -1)
+            todo = todo[~settled]
+        out[todo] = votes[todo] > 0
+        return out
 
 
+# ray directions of the parity test, tried in turn (the first is trimesh's default)
+CONTAINS_DIRECTIONS = tuple(np.asarray(d) / np.linalg.norm(d) for d in (
+    (0.4395064455, 0.617598629942, 0.652231566745), (-0.7215, 0.2817, 0.6325),
+    (0.1513, -0.8764, 0.4572)))
 GRID_TRIANGLES_PER_CELL = 1.0  # target mean triangles per occupied grid cell
 GRID_MAX_CELLS = 256  # cells along the longest axis at most
 GRID_STEP_BUDGET = 16_384  # ray steps (of one cell) traversed per batch: bounds memory

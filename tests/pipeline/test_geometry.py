@@ -249,3 +249,14 @@ def test_closest_point_matches_trimesh() -> None:
     outside = ~tm.contains(pts)
     assert outside.sum() > 10
     assert (facing[outside] >= -1e-9).all(), "outside points get a face that looks at them"
+
+
+def test_contains_matches_trimesh_on_closed_meshes() -> None:
+    """Parity along fixed directions gives trimesh's contains_points answer on a closed
+    figure, on both backends."""
+    closed = samples.make("humanoid", segments=12).mesh
+    rng = np.random.default_rng(3)
+    lo, hi = closed.bounds
+    pts = lo + rng.random((400, 3)) * (hi - lo)
+    for surface in _surfaces(closed):
+        assert np.array_equal(surface.contains(pts), closed.contains(pts))

@@ -96,3 +96,21 @@ def test_a_closed_models_default_mass_is_water_times_its_volume_for_any_seed(
     volume = trimesh.Trimesh(res.mesh.vertices, res.mesh.faces, process=False).volume
     total = sum(b.mass for b in res.ragdoll.bodies)
     assert total == pytest.approx(1000.0 * volume, rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["rignet_9477_girl.obj", "teapot.obj"])
+def test_inside_tests_give_the_same_answer_on_every_call(name: str) -> None:
+    """Open meshes (overlapping shells, a lid's gap) leave some parity rays undecided; the
+    inside test, and so ``joints_inside``, must not then depend on chance (trimesh's
+    contains_points retries those along a random direction)."""
+    from autoragdoll.pipeline.geometry import RigSurface
+
+    require_shared_models()
+    res = run_model(name)
+    surface = RigSurface.build(res.mesh)
+    lo, hi = surface.mesh.bounds
+    pts = np.vstack([res.skeleton.positions,
+                     lo + np.random.default_rng(5).random((2000, 3)) * (hi - lo)])
+    first = surface.contains(pts)
+    for _ in range(5):
+        assert np.array_equal(surface.contains(pts), first)
