@@ -22,11 +22,19 @@ when every face is rigged (else through one over all faces: unrigged props and e
 bones too, as they always did). Candidate bones
 are tested nearest first, and a farther one only while no nearer one is seen (or it ties).
 
-Bodies with up to EXACT_MAX_VERTICES rigged vertices are solved exactly (sparse LU). Larger
-ones use a two-level solve: vertices are aggregated (a grid cell's vertices joined by mesh
-edges inside it, about COARSE_VERTICES aggregates), the system is restricted by a smoothed-
-aggregation prolongation P (``P^T M P x_c = P^T b``), solved exactly there, prolonged, and
-smoothed by Jacobi steps on the full system; cost then grows linearly with the mesh.
+Up to EXACT_MAX_VERTICES rigged vertices the system is solved exactly (sparse LU, all
+columns at once). Larger meshes, where the LU's fill grows faster than the mesh, use
+conjugate gradients preconditioned by a symmetric two-grid step: vertices are clustered (a
+grid cell's vertices joined by mesh edges inside it, about one cluster per COARSE_RATIO
+vertices; vertices whose heat is PIN_SHARE of their diagonal or more stay alone), a cluster's
+value is interpolated linearly to its vertices (its own value plus its least-squares gradient
+over the linked clusters times the offset from its centre), the coarse matrix is the Galerkin
+product ``P^T M P``, factored once, and the step is Jacobi, coarse correction, Jacobi. The
+iteration starts from the coarse solution and stops when every column's preconditioned
+residual has fallen to PCG_RTOL of its first (at most PCG_MAX_STEPS); the weights then match
+the exact solve's to about 0.1-0.2% of a vertex's weight on average. The coarse solution
+alone would be off by about 0.5%: heat is weakly screened (``A H`` is ~1e-4 of the
+diagonal), so the smooth error costs almost no energy and any coarse operator misplaces it.
 
 Vertices outside ``mesh.rig_mask`` (props, eyes, small parts) move rigidly: each such
 connected component gets weight 1 on the proximal joint of the bone nearest to it, or on
@@ -38,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import splu
+from scipy.sparse.linalg import SuperLU, splu
 
 from autoragdoll.pipeline.geometry import (
     DISTANCE_CHUNK,
@@ -70,12 +78,16 @@ MIN_DISTANCE_REL = 1e-4  # floor of d(v), relative to the bounding-box diagonal
 AREA_FLOOR_REL = 1e-6  # floor of a vertex area, relative to the mean vertex area
 MIN_WEIGHT = 1e-3  # weights below this are dropped before renormalising
 PRUNE_CHUNK = 65_536  # rows pruned per block
-EXACT_MAX_VERTICES = 250_000  # rigged vertices solved exactly; more use the two-level solve
-COARSE_VERTICES = 45_000  # aggregates the two-level solve aims at
-JACOBI_OMEGA = 2.0 / 3.0  # damping of the prolongation smoother and the Jacobi steps
-SMOOTH_STEPS = 2  # Jacobi steps on the full system after the coarse solve
-SMOOTH_BLOCK = 4  # weight columns smoothed together
-PROLONG_STEPS = 2  # Jacobi smoothings of the piecewise-constant prolongation
+EXACT_MAX_VERTICES = 100_000  # rigged vertices solved exactly; more use the two-grid solve
+COARSE_RATIO = 12.0  # rigged vertices per cluster of the two-grid solve
+COARSE_MIN = 2_000  # fewest clusters of the two-grid solve
+CELL_AREA_FACTOR = 1.3  # grid cell area per cluster, in units of surface area per cluster
+GRADIENT_RIDGE = 1e-3  # ridge of the interpolation's gradient fit, relative to its trace
+JACOBI_OMEGA = 2.0 / 3.0  # damping of the two-grid preconditioner's Jacobi steps
+PCG_RTOL = 0.2  # conjugate gradients stop at this share of each column's first residual
+PCG_MAX_STEPS = 10  # most conjugate-gradient steps
+PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
+SOLVE_ENTRIES = 4_000_000  # vertices x weight columns iterated together (memory bound)
 
 
 def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
@@ -260,65 +272,132 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     report(0.55)
     if len(verts) <= EXACT_MAX_VERTICES:
         return _solve_exact(system, rhs)
-    return _solve_two_level(system, rhs, verts, faces, report)
+    return _solve_two_level(system, rhs, verts, area, area * heat)
 
 
 def _solve_exact(system: sp.csc_matrix, rhs: F64) -> F64:
     """Sparse LU solve of the symmetric positive definite system, every column at once."""
-    solve = splu(system, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                 options={"SymmetricMode": True})
-    return np.asarray(solve.solve(rhs), dtype=np.float64)
+    return np.asarray(_factor(system).solve(rhs), dtype=np.float64)
 
 
-def _aggregates(verts: F64, faces: I64, target: int) -> I64:
-    """(n,) aggregate label of each vertex: a grid cell's vertices joined by edges inside it.
+def _clusters(verts: F64, edges: I64, area: F64, alone: BoolA, target: int) -> I64:
+    """(n,) cluster label of each vertex: a grid cell's vertices joined by edges inside it,
+    about ``target`` of them; vertices in ``alone`` are clusters of their own.
 
-    The cell is sized for about ``target`` aggregates; touching parts (two legs, a shell's
-    two sides) never share an aggregate unless an edge joins them within the cell.
+    Touching parts (two legs, a shell's two sides) never share a cluster unless an edge
+    joins them within the cell.
     """
     n = len(verts)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    lo = verts.min(axis=0)
-    length = float(np.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=1).mean())
-    cell = max(length * np.sqrt(n / max(target, 1)), TINY)
-    label = _cell_components(verts - lo, edges, cell)
-    count = int(label.max()) + 1
-    if count < 0.8 * target:  # aggregates scale as cell^-2 on a surface: one correction
-        label = _cell_components(verts - lo, edges, cell * np.sqrt(count / target))
-    return label
-
-
-def _cell_components(verts: F64, edges: I64, cell: float) -> I64:
-    """(n,) label: connected components of the edges whose two ends share a grid cell."""
-    n = len(verts)
-    key = np.floor(verts / cell).astype(np.int64)
+    cell = max(float(np.sqrt(CELL_AREA_FACTOR * area.sum() / max(target, 1))), TINY)
+    key = np.floor((verts - verts.min(axis=0)) / cell).astype(np.int64)
     flat = (key[:, 0] * (key[:, 1].max() + 1) + key[:, 1]) * (key[:, 2].max() + 1) + key[:, 2]
-    inner = edges[flat[edges[:, 0]] == flat[edges[:, 1]]]
-    graph = sp.coo_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])), shape=(n, n))
+    inner = edges[(flat[edges[:, 0]] == flat[edges[:, 1]]) & ~alone[edges[:, 0]]
+                  & ~alone[edges[:, 1]]]
+    graph = sp.csr_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     return np.asarray(label, np.int64)
 
 
-def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, faces: I64,
-                     report: Progress) -> F64:
-    """Smoothed-aggregation coarse solve, prolonged and Jacobi-smoothed on the full system."""
+def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
+                     heat_mass: F64) -> F64:
+    """Conjugate gradients preconditioned by a symmetric two-grid step, from the coarse
+    solution, per block of columns (memory bounded); deterministic."""
     a = system.tocsr()
-    label = _aggregates(verts, faces, COARSE_VERTICES)
+    upper = sp.triu(a, k=1, format="coo")
+    edges = np.stack([upper.row, upper.col], axis=1).astype(np.int64)  # each edge once
+    del upper
+    label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * a.diagonal(),
+                      max(COARSE_MIN, round(len(verts) / COARSE_RATIO)))
+    prolong = _linear_prolongation(label, verts, area, edges)
+    del edges, label
+    restrict = prolong.T.tocsr()
+    coarse = _factor((restrict @ (a @ prolong)).tocsc())
+    a32, prolong32, restrict32 = (m.astype(np.float32) for m in (a, prolong, restrict))
+    inv_diag = (JACOBI_OMEGA / a.diagonal()).astype(np.float32)[:, None]
+
+    def precondition(r: F64) -> F64:
+        """Jacobi, coarse correction, Jacobi (single precision: a preconditioner)."""
+        r32 = r.astype(np.float32)
+        z = inv_diag * r32
+        z += prolong32 @ coarse.solve(restrict32 @ (r32 - a32 @ z)).astype(np.float32)
+        z += inv_diag * (r32 - a32 @ z)
+        return np.asarray(z, dtype=np.float64)
+
+    out = np.empty_like(rhs)
+    block = max(1, min(rhs.shape[1], SOLVE_ENTRIES // max(len(verts), 1)))
+    for lo in range(0, rhs.shape[1], block):
+        b = np.ascontiguousarray(rhs[:, lo:lo + block])
+        x = np.asarray(prolong @ coarse.solve(restrict @ b), dtype=np.float64)
+        r = b - a @ x
+        z = precondition(r)
+        d = z
+        rz = np.einsum("ij,ij->j", r, z)
+        stop = PCG_RTOL**2 * rz
+        for _ in range(PCG_MAX_STEPS):
+            q = a @ d
+            alpha = _ratio(rz, np.einsum("ij,ij->j", d, q))
+            x += alpha * d
+            r -= alpha * q
+            z = precondition(r)
+            rz_next = np.einsum("ij,ij->j", r, z)
+            if (rz_next <= stop).all():
+                break
+            d = z + _ratio(rz_next, rz) * d
+            rz = rz_next
+        out[:, lo:lo + block] = x
+    return out
+
+
+def _ratio(num: F64, den: F64) -> F64:
+    """num / den per column, 0 where den is 0 (a column already solved)."""
+    return np.divide(num, den, out=np.zeros_like(num), where=den != 0.0)
+
+
+def _factor(matrix: sp.csc_matrix) -> SuperLU:
+    """Sparse LU of a symmetric positive definite matrix (diagonal pivots)."""
+    return splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True})
+
+
+def _linear_prolongation(label: I64, verts: F64, area: F64, edges: I64) -> sp.csr_matrix:
+    """(n, c) interpolation of cluster values: at each vertex, its cluster's value plus the
+    cluster's least-squares gradient (over the clusters an edge links it to) times the
+    vertex's offset from the cluster's area centre. Rows sum to 1: constants and locally
+    linear fields are reproduced."""
     n, c = len(verts), int(label.max()) + 1
-    tentative = sp.csr_matrix((np.ones(n), (np.arange(n), label)), shape=(n, c))
-    inv_diag = 1.0 / np.maximum(a.diagonal(), TINY)
-    prolong = tentative.tocsr()
-    for _ in range(PROLONG_STEPS):
-        prolong = (prolong - JACOBI_OMEGA * sp.diags(inv_diag) @ (a @ prolong)).tocsr()
-    coarse = (prolong.T @ a @ prolong).tocsc()
-    report(0.7)
-    x = prolong @ _solve_exact(coarse, prolong.T @ rhs)
-    report(0.85)
-    for lo in range(0, x.shape[1], SMOOTH_BLOCK):  # columns are independent: bounded memory
-        cols = slice(lo, lo + SMOOTH_BLOCK)
-        for _ in range(SMOOTH_STEPS):
-            x[:, cols] += JACOBI_OMEGA * inv_diag[:, None] * (rhs[:, cols] - a @ x[:, cols])
-    return np.asarray(x, dtype=np.float64)
+    mass = np.maximum(np.bincount(label, weights=area, minlength=c), TINY)
+    centre = np.stack([np.bincount(label, weights=area * verts[:, k], minlength=c)
+                       for k in range(3)], axis=1) / mass[:, None]
+    li, lj = label[edges[:, 0]], label[edges[:, 1]]
+    cut = li != lj
+    links = sp.csr_matrix((np.ones(2 * int(cut.sum())),
+                           (np.concatenate([li[cut], lj[cut]]), np.concatenate([lj[cut], li[cut]]))),
+                          shape=(c, c))
+    links.sum_duplicates()
+    ptr, other = links.indptr, links.indices
+    degree = np.diff(ptr)
+    owner = np.repeat(np.arange(c), degree)
+    step = centre[other] - centre[owner]
+    moment = np.stack([np.bincount(owner, weights=step[:, p] * step[:, q], minlength=c)
+                       for p in range(3) for q in range(3)], axis=1).reshape(c, 3, 3)
+    trace = np.trace(moment, axis1=1, axis2=2)
+    moment += (GRADIENT_RIDGE * trace + (trace <= 0.0))[:, None, None] * np.eye(3)
+    # the weight of link (A, B) at a vertex of A is offset . M_A^-1 step_AB
+    lever = np.einsum("lij,lj->li", np.linalg.inv(moment)[owner], step)
+    count = degree[label]
+    rows = np.repeat(np.arange(n), count)
+    slot = np.arange(len(rows)) + np.repeat(ptr[label] - (np.cumsum(count) - count), count)
+    coef = np.einsum("ek,ek->e", (verts - centre[label])[rows], lever[slot])
+    # each row: the links' coefficients, then the own cluster's (rows sum to 1)
+    indptr = np.concatenate([[0], np.cumsum(count + 1)])
+    own = indptr[1:] - 1
+    data = np.empty(indptr[-1])
+    indices = np.empty(indptr[-1], dtype=np.int64)
+    linked = np.ones(indptr[-1], dtype=bool)
+    linked[own] = False
+    data[linked], indices[linked] = coef, other[slot]
+    data[own], indices[own] = 1.0 - np.bincount(rows, weights=coef, minlength=n), label
+    return sp.csr_matrix((data, indices, indptr), shape=(n, c))
 
 
 def _blind_components_see_all(visible: BoolA, component: I64) -> BoolA:

@@ -206,14 +206,16 @@ def test_deterministic_and_single_joint() -> None:
 
 
 def test_two_level_solve_stays_close_to_the_exact_one(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Large bodies use the aggregated solve: its weights stay near the exact solve's."""
-    sample = samples.make("humanoid", segments=40)
+    """Large bodies use the two-grid solve: its weights match the exact solve's closely."""
+    sample = samples.make("humanoid", segments=60)
     mesh, skel = samples.to_mesh(sample), samples.true_skeleton(sample)
+    assert len(mesh.vertices) > 20_000
     exact = _dense(skinning.run(mesh, skel, options=OPTIONS), len(skel.names))
     monkeypatch.setattr(skinning, "EXACT_MAX_VERTICES", 1000)
-    monkeypatch.setattr(skinning, "COARSE_VERTICES", len(mesh.vertices) // 6)
     approx = _dense(skinning.run(mesh, skel, options=OPTIONS), len(skel.names))
     moved = 0.5 * np.abs(approx - exact).sum(axis=1)  # weight share that changed joint
-    assert moved.mean() < 0.03 and np.quantile(moved, 0.99) < 0.15
+    assert moved.mean() < 0.005 and np.quantile(moved, 0.99) < 0.03
     assert np.allclose(approx.sum(axis=1), 1.0)
-    assert (approx.argmax(axis=1) == exact.argmax(axis=1)).mean() > 0.97
+    assert (approx.argmax(axis=1) == exact.argmax(axis=1)).mean() > 0.99
+    again = _dense(skinning.run(mesh, skel, options=OPTIONS), len(skel.names))
+    np.testing.assert_array_equal(again, approx)
