@@ -25,16 +25,17 @@ are tested nearest first, and a farther one only while no nearer one is seen (or
 Up to EXACT_MAX_VERTICES rigged vertices the system is solved exactly (sparse LU, all
 columns at once). Larger meshes, where the LU's fill grows faster than the mesh, use
 conjugate gradients preconditioned by a symmetric two-grid step: vertices are clustered (a
-grid cell's vertices joined by mesh edges inside it, about one cluster per COARSE_RATIO
-vertices; vertices whose heat is PIN_SHARE of their diagonal or more stay alone), a cluster's
-value is interpolated linearly to its vertices (its own value plus its least-squares gradient
-over the linked clusters times the offset from its centre), the coarse matrix is the Galerkin
-product ``P^T M P``, factored once, and the step is Jacobi, coarse correction, Jacobi. The
-iteration starts from the coarse solution and stops when every column's preconditioned
-residual has fallen to PCG_RTOL of its first (at most PCG_MAX_STEPS); the weights then match
-the exact solve's to about 0.1-0.2% of a vertex's weight on average. The coarse solution
-alone would be off by about 0.5%: heat is weakly screened (``A H`` is ~1e-4 of the
-diagonal), so the smooth error costs almost no energy and any coarse operator misplaces it.
+grid cell's vertices joined by mesh edges inside it, one cluster per COARSE_RATIO vertices
+up to COARSE_MAX; vertices whose heat is PIN_SHARE of their diagonal or more stay alone), a
+cluster's value is interpolated linearly to its vertices (its own value plus its
+least-squares gradient over the linked clusters times the offset from its centre), the
+coarse matrix is the Galerkin product ``P^T M P``, factored once, and the step is Jacobi,
+coarse correction, Jacobi. The iteration (single precision, a residual in double) starts
+from the coarse solution and stops when every column's preconditioned residual has fallen
+to PCG_RTOL of its first (at most PCG_MAX_STEPS); the weights then match the exact solve's
+to about 0.1-0.3% of a vertex's weight on average. The coarse solution alone would be off
+by about 0.5-2%: heat is weakly screened (``A H`` is ~1e-4 of the diagonal), so a smooth
+error costs almost no energy and any coarse operator misplaces it.
 
 Vertices outside ``mesh.rig_mask`` (props, eyes, small parts) move rigidly: each such
 connected component gets weight 1 on the proximal joint of the bone nearest to it, or on
@@ -45,6 +46,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import SuperLU, splu
 
@@ -70,6 +72,8 @@ from autoragdoll.pipeline.results import (
     frozen_array,
 )
 
+F32 = NDArray[np.float32]
+
 SLOTS = 4  # columns of SkinWeights.joints / .weights
 HEAT_C = 1.0  # Pinocchio's c in H_vv = c / d^2
 CANDIDATE_BONES = 4  # nearest bones tested for visibility per vertex
@@ -81,10 +85,11 @@ PRUNE_CHUNK = 65_536  # rows pruned per block
 EXACT_MAX_VERTICES = 100_000  # rigged vertices solved exactly; more use the two-grid solve
 COARSE_RATIO = 12.0  # rigged vertices per cluster of the two-grid solve
 COARSE_MIN = 2_000  # fewest clusters of the two-grid solve
+COARSE_MAX = 25_000  # most clusters (their LU's fill grows faster than their count)
 CELL_AREA_FACTOR = 1.3  # grid cell area per cluster, in units of surface area per cluster
 GRADIENT_RIDGE = 1e-3  # ridge of the interpolation's gradient fit, relative to its trace
 JACOBI_OMEGA = 2.0 / 3.0  # damping of the two-grid preconditioner's Jacobi steps
-PCG_RTOL = 0.2  # conjugate gradients stop at this share of each column's first residual
+PCG_RTOL = 0.25  # conjugate gradients stop at this share of each column's first residual
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
 SOLVE_ENTRIES = 4_000_000  # vertices x weight columns iterated together (memory bound)
@@ -307,44 +312,48 @@ def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
     edges = np.stack([upper.row, upper.col], axis=1).astype(np.int64)  # each edge once
     del upper
     label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * a.diagonal(),
-                      max(COARSE_MIN, round(len(verts) / COARSE_RATIO)))
+                      int(np.clip(len(verts) / COARSE_RATIO, COARSE_MIN, COARSE_MAX)))
     prolong = _linear_prolongation(label, verts, area, edges)
     del edges, label
-    restrict = prolong.T.tocsr()
-    coarse = _factor((restrict @ (a @ prolong)).tocsc())
-    a32, prolong32, restrict32 = (m.astype(np.float32) for m in (a, prolong, restrict))
+    coarse = _factor((prolong.T @ (a @ prolong)).astype(np.float32).tocsc())
+    # the preconditioner and the iteration run in single precision; the residual the
+    # iteration starts from, and the sum it ends with, in double
+    prolong32 = prolong.astype(np.float32)
+    restrict32 = prolong32.T.tocsr()
+    a32 = a.astype(np.float32)
+    del prolong
     inv_diag = (JACOBI_OMEGA / a.diagonal()).astype(np.float32)[:, None]
 
-    def precondition(r: F64) -> F64:
-        """Jacobi, coarse correction, Jacobi (single precision: a preconditioner)."""
-        r32 = r.astype(np.float32)
-        z = inv_diag * r32
-        z += prolong32 @ coarse.solve(restrict32 @ (r32 - a32 @ z)).astype(np.float32)
-        z += inv_diag * (r32 - a32 @ z)
-        return np.asarray(z, dtype=np.float64)
+    def precondition(r: F32) -> F32:
+        """Jacobi, coarse correction, Jacobi."""
+        z = inv_diag * r
+        z += prolong32 @ coarse.solve(restrict32 @ (r - a32 @ z))
+        z += inv_diag * (r - a32 @ z)
+        return np.asarray(z, dtype=np.float32)
 
     out = np.empty_like(rhs)
     block = max(1, min(rhs.shape[1], SOLVE_ENTRIES // max(len(verts), 1)))
     for lo in range(0, rhs.shape[1], block):
         b = np.ascontiguousarray(rhs[:, lo:lo + block])
-        x = np.asarray(prolong @ coarse.solve(restrict @ b), dtype=np.float64)
-        r = b - a @ x
+        x = (prolong32 @ coarse.solve(restrict32 @ b.astype(np.float32))).astype(np.float64)
+        r = (b - a @ x).astype(np.float32)
+        x32 = np.zeros_like(r)
         z = precondition(r)
         d = z
-        rz = np.einsum("ij,ij->j", r, z)
+        rz = np.einsum("ij,ij->j", r, z, dtype=np.float64)
         stop = PCG_RTOL**2 * rz
         for _ in range(PCG_MAX_STEPS):
-            q = a @ d
-            alpha = _ratio(rz, np.einsum("ij,ij->j", d, q))
-            x += alpha * d
+            q = a32 @ d
+            alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(np.float32)
+            x32 += alpha * d
             r -= alpha * q
             z = precondition(r)
-            rz_next = np.einsum("ij,ij->j", r, z)
+            rz_next = np.einsum("ij,ij->j", r, z, dtype=np.float64)
             if (rz_next <= stop).all():
                 break
-            d = z + _ratio(rz_next, rz) * d
+            d = z + _ratio(rz_next, rz).astype(np.float32) * d
             rz = rz_next
-        out[:, lo:lo + block] = x
+        out[:, lo:lo + block] = x + x32
     return out
 
 
