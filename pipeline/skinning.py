@@ -306,55 +306,64 @@ def _clusters(verts: F64, edges: I64, area: F64, alone: BoolA, target: int) -> I
 def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
                      heat_mass: F64) -> F64:
     """Conjugate gradients preconditioned by a symmetric two-grid step, from the coarse
-    solution, per block of columns (memory bounded); deterministic."""
-    a = system.tocsr()
-    upper = sp.triu(a, k=1, format="coo")
+    solution, per block of columns (memory bounded; the answer overwrites ``rhs``);
+    deterministic."""
+    upper = sp.triu(system, k=1, format="coo")
     edges = np.stack([upper.row, upper.col], axis=1).astype(np.int64)  # each edge once
     del upper
-    label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * a.diagonal(),
+    diagonal = system.diagonal()
+    label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * diagonal,
                       int(np.clip(len(verts) / COARSE_RATIO, COARSE_MIN, COARSE_MAX)))
-    prolong = _linear_prolongation(label, verts, area, edges)
-    del edges, label
-    coarse = _factor((prolong.T @ (a @ prolong)).astype(np.float32).tocsc())
     # the preconditioner and the iteration run in single precision; the residual the
     # iteration starts from, and the sum it ends with, in double
-    prolong32 = prolong.astype(np.float32)
-    restrict32 = prolong32.T.tocsr()
-    a32 = a.astype(np.float32)
-    del prolong
-    inv_diag = (JACOBI_OMEGA / a.diagonal()).astype(np.float32)[:, None]
+    prolong = _linear_prolongation(label, verts, area, edges).astype(np.float32)
+    del edges, label
+    restrict = prolong.T.tocsr()
+    a32 = system.astype(np.float32).tocsr()
+    coarse = _factor((restrict @ (a32 @ prolong)).tocsc())
+    inv_diag = (JACOBI_OMEGA / diagonal).astype(np.float32)[:, None]
+
+    def residual(r: F32, z: F32) -> F32:
+        """r - M z, in a new array."""
+        out = a32 @ z
+        np.subtract(r, out, out=out)
+        return np.asarray(out, dtype=np.float32)
 
     def precondition(r: F32) -> F32:
         """Jacobi, coarse correction, Jacobi."""
         z = inv_diag * r
-        z += prolong32 @ coarse.solve(restrict32 @ (r - a32 @ z))
-        z += inv_diag * (r - a32 @ z)
+        z += prolong @ coarse.solve(restrict @ residual(r, z))
+        rest = residual(r, z)
+        rest *= inv_diag
+        z += rest
         return np.asarray(z, dtype=np.float32)
 
-    out = np.empty_like(rhs)
     block = max(1, min(rhs.shape[1], SOLVE_ENTRIES // max(len(verts), 1)))
-    for lo in range(0, rhs.shape[1], block):
+    for lo in range(0, rhs.shape[1], block):  # each block's answer replaces its right-hand side
         b = np.ascontiguousarray(rhs[:, lo:lo + block])
-        x = (prolong32 @ coarse.solve(restrict32 @ b.astype(np.float32))).astype(np.float64)
-        r = (b - a @ x).astype(np.float32)
-        x32 = np.zeros_like(r)
+        x = (prolong @ coarse.solve(restrict @ b.astype(np.float32))).astype(np.float64)
+        b -= system @ x
+        r = b.astype(np.float32)
+        del b
         z = precondition(r)
-        d = z
+        d = z.copy()
         rz = np.einsum("ij,ij->j", r, z, dtype=np.float64)
         stop = PCG_RTOL**2 * rz
         for _ in range(PCG_MAX_STEPS):
             q = a32 @ d
             alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(np.float32)
-            x32 += alpha * d
             r -= alpha * q
+            x += alpha * d
+            del q
             z = precondition(r)
             rz_next = np.einsum("ij,ij->j", r, z, dtype=np.float64)
             if (rz_next <= stop).all():
                 break
-            d = z + _ratio(rz_next, rz).astype(np.float32) * d
+            d *= _ratio(rz_next, rz).astype(np.float32)
+            d += z
             rz = rz_next
-        out[:, lo:lo + block] = x + x32
-    return out
+        rhs[:, lo:lo + block] = x
+    return rhs
 
 
 def _ratio(num: F64, den: F64) -> F64:
@@ -396,13 +405,17 @@ def _linear_prolongation(label: I64, verts: F64, area: F64, edges: I64) -> sp.cs
     count = degree[label]
     rows = np.repeat(np.arange(n), count)
     slot = np.arange(len(rows)) + np.repeat(ptr[label] - (np.cumsum(count) - count), count)
-    coef = np.einsum("ek,ek->e", (verts - centre[label])[rows], lever[slot])
+    offset = verts - centre[label]
+    coef = offset[rows, 0] * lever[slot, 0]
+    for k in (1, 2):
+        coef += offset[rows, k] * lever[slot, k]
+    del offset
     # each row: the links' coefficients, then the own cluster's (rows sum to 1)
     indptr = np.concatenate([[0], np.cumsum(count + 1)])
     own = indptr[1:] - 1
-    data = np.empty(indptr[-1])
-    indices = np.empty(indptr[-1], dtype=np.int64)
-    linked = np.ones(indptr[-1], dtype=bool)
+    data = np.empty(int(indptr[-1]))
+    indices = np.empty(int(indptr[-1]), dtype=np.int64)
+    linked = np.ones(int(indptr[-1]), dtype=bool)
     linked[own] = False
     data[linked], indices[linked] = coef, other[slot]
     data[own], indices[own] = 1.0 - np.bincount(rows, weights=coef, minlength=n), label
