@@ -320,7 +320,10 @@ def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
     del edges, label
     restrict = prolong.T.tocsr()
     a32 = system.astype(np.float32).tocsr()
-    coarse = _factor((restrict @ (a32 @ prolong)).tocsc())
+    try:
+        coarse = _factor((restrict @ (a32 @ prolong)).tocsc())
+    except RuntimeError:  # a singular coarse matrix (degenerate clusters): solve exactly
+        return _solve_exact(system, rhs)
     inv_diag = (JACOBI_OMEGA / diagonal).astype(np.float32)[:, None]
 
     def residual(r: F32, z: F32) -> F32:

@@ -219,3 +219,25 @@ def test_two_level_solve_stays_close_to_the_exact_one(monkeypatch: pytest.Monkey
     assert (approx.argmax(axis=1) == exact.argmax(axis=1)).mean() > 0.99
     again = _dense(skinning.run(mesh, skel, options=OPTIONS), len(skel.names))
     np.testing.assert_array_equal(again, approx)
+
+
+def test_singular_coarse_matrix_falls_back_to_the_exact_solve(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A coarse matrix that cannot be factored leaves the body to the exact solve."""
+    sample = samples.make("humanoid")
+    mesh, skel = samples.to_mesh(sample), samples.true_skeleton(sample)
+    exact = skinning.run(mesh, skel, options=OPTIONS)
+    factor, calls = skinning._factor, []
+
+    def coarse_fails(matrix: object) -> object:
+        calls.append(matrix)
+        if len(calls) == 1:
+            raise RuntimeError("Factor is exactly singular")
+        return factor(matrix)
+
+    monkeypatch.setattr(skinning, "EXACT_MAX_VERTICES", 100)
+    monkeypatch.setattr(skinning, "_factor", coarse_fails)
+    fallback = skinning.run(mesh, skel, options=OPTIONS)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(fallback.joints, exact.joints)
+    np.testing.assert_array_equal(fallback.weights, exact.weights)
