@@ -341,8 +341,10 @@ def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
         z += rest
         return np.asarray(z, dtype=np.float32)
 
-    block = max(1, min(rhs.shape[1], SOLVE_ENTRIES // max(len(verts), 1)))
-    for lo in range(0, rhs.shape[1], block):  # each block's answer replaces its right-hand side
+    columns = rhs.shape[1]
+    blocks = -(-columns // max(1, SOLVE_ENTRIES // max(len(verts), 1)))
+    block = -(-columns // max(blocks, 1))  # as even as the memory bound allows
+    for lo in range(0, columns, block):  # each block's answer replaces its right-hand side
         b = np.ascontiguousarray(rhs[:, lo:lo + block])
         x = (prolong @ coarse.solve(restrict @ b.astype(np.float32))).astype(np.float64)
         b -= system @ x
