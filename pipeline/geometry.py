@@ -43,7 +43,52 @@ def model_size(vertices: F64) -> float:
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
     if len(v) == 0:
         return 1.0
-    return float(np.linalg.norm(np.ptp(v, axis=0))) or 1.0
+    return float(np.linalg.norm(extent(v))) or 1.0
+
+
+# numpy reduces a (n, 3) array over its long axis, or over its 3-wide one, far slower than
+# it reduces a column: these give the same numbers (min and max are exact; a 3-term sum
+# runs left to right either way) at a fraction of the cost on big arrays.
+
+
+def bounds(v: F64) -> tuple[F64, F64]:
+    """(v.min(axis=0), v.max(axis=0)) of a non-empty (n, k) array, one column at a time."""
+    cols = range(v.shape[1])
+    return (np.array([v[:, k].min() for k in cols], v.dtype),
+            np.array([v[:, k].max() for k in cols], v.dtype))
+
+
+def extent(v: F64) -> F64:
+    """np.ptp(v, axis=0) of a non-empty (n, k) array, one column at a time."""
+    lo, hi = bounds(v)
+    out: F64 = hi - lo
+    return out
+
+
+def column_means(v: F64) -> F64:
+    """v.mean(axis=0) of a non-empty (n, k) array: numpy sums over the long axis row after
+    row, which is what a column's cumulative sum does (not the pairwise sum of a column)."""
+    if len(v) == 0:
+        return np.asarray(v.mean(axis=0), np.float64)  # numpy's NaN and warning
+    sums = np.array([np.cumsum(v[:, k])[-1] for k in range(v.shape[1])], np.float64)
+    out: F64 = sums / len(v)
+    return out
+
+
+def row_norms(v: F64) -> F64:
+    """np.linalg.norm(v, axis=1) of (n, 3) v: the same sums in the same order."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    return np.asarray(np.sqrt(x * x + y * y + z * z), np.float64)
+
+
+def rows_all(b: BoolA) -> BoolA:
+    """b.all(axis=1) of a (n, 3) boolean array."""
+    return np.asarray(b[:, 0] & b[:, 1] & b[:, 2], np.bool_)
+
+
+def all_marked(mask: BoolA, faces: I64) -> BoolA:
+    """(m,) mask[faces].all(axis=1): faces whose three corners are all marked."""
+    return np.asarray(mask[faces[:, 0]] & mask[faces[:, 1]] & mask[faces[:, 2]], np.bool_)
 
 
 def segment_params(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
@@ -100,9 +145,9 @@ def thickness_share(points: F64) -> float:
     p = np.asarray(points, np.float64).reshape(-1, 3)
     if len(p) < 3:
         return 0.0
-    x = p - p.mean(axis=0)
+    x = p - column_means(p)
     _, vecs = np.linalg.eigh(x.T @ x)
-    ext = np.ptp(x @ vecs, axis=0)
+    ext = extent(x @ vecs)
     return float(ext[0] / ext[2]) if ext[2] > 0.0 else 0.0
 
 
@@ -112,7 +157,7 @@ def thickness_share(points: F64) -> float:
 def rigged_faces(mesh: Mesh) -> I64:
     """(m, 3) int64 faces whose three vertices are all rigged, in the mesh's numbering."""
     f = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
-    keep = np.asarray(mesh.rig_mask, bool)[f].all(axis=1) if len(f) else np.zeros(0, bool)
+    keep = all_marked(np.asarray(mesh.rig_mask, bool), f) if len(f) else np.zeros(0, bool)
     return np.asarray(f[keep], np.int64)
 
 
@@ -121,7 +166,7 @@ def submesh(faces: I64, keep: BoolA) -> tuple[I64, I64]:
     kept = np.flatnonzero(keep)
     remap = np.full(len(keep), -1, dtype=np.int64)
     remap[kept] = np.arange(len(kept))
-    sub = faces[keep[faces].all(axis=1)]
+    sub = faces[all_marked(keep, faces)]
     return remap[sub], kept
 
 
@@ -129,8 +174,9 @@ def is_watertight(n: int, faces: I64) -> bool:
     """Every undirected edge of ``faces`` (over ``n`` vertices) is shared by exactly two faces."""
     if len(faces) == 0:
         return False
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    keys = np.sort(edges[:, 0] * np.int64(n) + edges[:, 1])
+    a = faces.ravel()
+    b = faces[:, [1, 2, 0]].ravel()
+    keys = np.sort(np.minimum(a, b) * np.int64(n) + np.maximum(a, b))
     if len(keys) % 2:
         return False
     first, second = keys[0::2], keys[1::2]

@@ -45,7 +45,7 @@ from autoragdoll.pipeline.errors import (
     UnsupportedExtension,
     UnsupportedFormat,
 )
-from autoragdoll.pipeline.geometry import cross_rows, is_watertight
+from autoragdoll.pipeline.geometry import cross_rows, extent, is_watertight, row_norms, rows_all
 from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
 from autoragdoll.pipeline.results import Mesh, frozen_array
 
@@ -570,7 +570,7 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
     faces, cross = faces[keep], cross[keep]
     verts, faces, uv = _drop_unreferenced(verts, faces, uv)
     _check_limits(len(verts), len(faces), options)
-    component, areas = _components(len(verts), faces, 0.5 * np.linalg.norm(cross, axis=1))
+    component, areas = _components(len(verts), faces, 0.5 * row_norms(cross))
     rig_mask = _rig_mask(verts, component, areas, options.min_component_share)
     return Mesh(
         vertices=frozen_array(verts, np.float64),
@@ -600,7 +600,7 @@ def _concatenate(
 
 def _check_finite(verts: NDArray[np.float64]) -> None:
     """Refuse NaN, infinite, and absurdly large coordinates (|x| > MAX_ABS_COORDINATE)."""
-    bad = ~np.isfinite(verts).all(axis=1)
+    bad = ~rows_all(np.isfinite(verts))
     if bad.any():
         raise InvalidGeometry(
             f"{int(bad.sum())} of {len(verts)} vertices have NaN or infinite coordinates "
@@ -626,8 +626,8 @@ def _merge_by_position(
 
 def _face_cross(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:
     """(m, 3) edge cross products: face normal times twice the face area."""
-    tri = verts[faces]
-    return cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    v0 = verts[faces[:, 0]]
+    return cross_rows(verts[faces[:, 1]] - v0, verts[faces[:, 2]] - v0)
 
 
 def _nondegenerate(
@@ -635,8 +635,8 @@ def _nondegenerate(
 ) -> NDArray[np.bool_]:
     """(m,) faces with three distinct corners and non-negligible area."""
     distinct = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
-    diag2 = float(np.sum(np.ptp(verts, axis=0) ** 2))
-    big = np.linalg.norm(cross, axis=1) > 2.0 * DEGENERATE_AREA_REL * diag2
+    diag2 = float(np.sum(extent(verts) ** 2))
+    big = row_norms(cross) > 2.0 * DEGENERATE_AREA_REL * diag2
     return np.asarray(distinct & big, np.bool_)
 
 
@@ -653,14 +653,14 @@ def _vertex_normals(
 ) -> NDArray[np.float64]:
     """(n, 3) unit area-weighted vertex normals (an incident face's normal where they cancel)."""
     corners = faces.reshape(-1)
-    summed = np.stack(
+    summed: NDArray[np.float64] = np.stack(
         [np.bincount(corners, weights=np.repeat(cross[:, k], 3), minlength=n) for k in range(3)],
         axis=1,
     )
-    face_unit = cross / np.linalg.norm(cross, axis=1, keepdims=True)
+    face_unit = cross / row_norms(cross)[:, None]
     some_face = np.zeros(n, np.int64)
     some_face[corners] = np.repeat(np.arange(len(faces)), 3)
-    length = np.linalg.norm(summed, axis=1, keepdims=True)
+    length = row_norms(summed)[:, None]
     ok = length[:, 0] > 0.0
     out = face_unit[some_face]
     out[ok] = summed[ok] / length[ok]

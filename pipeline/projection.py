@@ -60,9 +60,9 @@ FEET_CELLS = 48  # ...rasterised on this many cells across its longest horizonta
 def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
     """Project every vertex onto the plane of the largest-area view of the rigged part."""
     verts, faces = rigged_faces(mesh)
-    _refuse_degenerate(mesh, verts, faces)
-    up = _unit(np.asarray(mesh.up, np.float64))
     tri = verts[faces]
+    _refuse_degenerate(mesh, verts, faces, tri)
+    up = _unit(np.asarray(mesh.up, np.float64))
     centres, weights = _centres(tri)
     pca_dir, pca_axes = _pca(centres, weights)
     rng = np.random.default_rng(options.seed)
@@ -189,18 +189,17 @@ def rigged_faces(mesh: Mesh) -> tuple[F64, NDArray[np.int64]]:
     return v, (rigged if len(rigged) else f)
 
 
-def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64]) -> None:
+def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64], tri: F64) -> None:
     """Raise DegenerateMesh for a flat rigged part, or a closed one of no volume: it has no
-    body to rig, and its masses would be arbitrary."""
+    body to rig, and its masses would be arbitrary. ``tri`` is ``verts[faces]``."""
     used = verts[used_vertices(faces, len(verts))]
     share = geometry.thickness_share(used)
     if share < geometry.FLAT_SHARE:
         raise DegenerateMesh(
             f"the mesh is flat: {share:.2g} of its length thick (at least "
             f"{geometry.FLAT_SHARE:g} is needed for a body with volume)", stage="projection")
-    tri = verts[faces]
     volume = abs(float(np.einsum("fk,fk->f", tri[:, 0], geometry.cross_rows(tri[:, 1], tri[:, 2])).sum())) / 6
-    box = float(np.prod(np.ptp(used, axis=0)))
+    box = float(np.prod(geometry.extent(used)))
     if mesh.watertight and volume <= geometry.FLAT_SHARE * box * geometry.FLAT_SHARE:
         raise DegenerateMesh("the closed mesh encloses no volume", stage="projection")
 
@@ -215,7 +214,7 @@ def _centres(tri: F64) -> tuple[F64, F64]:
     areas = _areas(tri)
     if not areas.sum() > 0:
         raise EmptyMesh("the rigged faces have zero total area", stage="projection")
-    centres: F64 = tri.mean(axis=1)
+    centres: F64 = (tri[:, 0] + tri[:, 1] + tri[:, 2]) / 3.0  # tri.mean(axis=1)
     return centres, areas
 
 
@@ -259,8 +258,8 @@ def _areas(tri: F64) -> F64:
 
 def _diameter(points: F64) -> float:
     """Twice the largest distance from the centroid: a rotation-invariant size."""
-    c = points.mean(axis=0)
-    return float(2.0 * np.sqrt(((points - c) ** 2).sum(axis=1).max()))
+    d = points - geometry.column_means(points)
+    return float(2.0 * np.sqrt((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]).max()))
 
 
 class _Raster:

@@ -24,6 +24,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
+from autoragdoll.pipeline import geometry
 from autoragdoll.pipeline.errors import DegenerateSilhouette
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.projection import rigged_faces, surface_samples, used_vertices
@@ -48,7 +49,7 @@ def run(mesh: Mesh, proj: Projection, *, options: PipelineOptions) -> Silhouette
     _, faces = rigged_faces(mesh)
     pts = np.asarray(proj.points, np.float64)
     used = used_vertices(faces, len(pts))
-    extent = float(np.ptp(pts[used], axis=0).max()) if len(used) else 0.0
+    extent = float(geometry.extent(pts[used]).max()) if len(used) else 0.0
     if not extent > 0:
         raise DegenerateSilhouette("the rigged part projects to a single point", stage=STAGE)
     if options.silhouette == "alpha":
@@ -62,10 +63,10 @@ def run(mesh: Mesh, proj: Projection, *, options: PipelineOptions) -> Silhouette
 
 def contour_outline(points: F64, faces: I64, extent: float) -> shapely.Geometry:
     """Exact union of the projected triangles ``points[faces]`` as a (Multi)Polygon."""
-    faces = _visible_faces(points, faces, extent)
+    faces, area = _visible_faces(points, faces, extent)
     if len(faces) == 0:
         raise DegenerateSilhouette("every rigged face is seen edge-on", stage=STAGE)
-    edges = _contour_edges(points, faces)
+    edges = _contour_edges(points, faces, area > 0)
     lines = shapely.linestrings(points[edges])
     cells = np.asarray(shapely.get_parts(shapely.polygonize(shapely.get_parts(
         shapely.union_all(lines)))))
@@ -76,11 +77,13 @@ def contour_outline(points: F64, faces: I64, extent: float) -> shapely.Geometry:
     return shapely.coverage_union_all(cells[inside])
 
 
-def _visible_faces(points: F64, faces: I64, extent: float) -> I64:
-    """Faces whose projection has non-negligible area."""
-    tri = points[faces]
-    area = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    return faces[np.abs(area) > FACE_AREA_EPS * extent**2]
+def _visible_faces(points: F64, faces: I64, extent: float) -> tuple[I64, F64]:
+    """Faces whose projection has non-negligible area, and their signed projected areas
+    (twice the area, positive counter-clockwise)."""
+    p0 = points[faces[:, 0]]
+    area = _cross(points[faces[:, 1]] - p0, points[faces[:, 2]] - p0)
+    keep = np.abs(area) > FACE_AREA_EPS * extent**2
+    return faces[keep], area[keep]
 
 
 def _cross(a: F64, b: F64) -> F64:
@@ -88,20 +91,28 @@ def _cross(a: F64, b: F64) -> F64:
     return out
 
 
-def _contour_edges(points: F64, faces: I64) -> I64:
-    """(k, 2) edges with projected faces on at most one side: the outline's candidates."""
+def _contour_edges(points: F64, faces: I64, ccw: NDArray[np.bool_]) -> I64:
+    """(k, 2) edges (lo, hi), sorted, with projected faces on at most one side: the
+    outline's candidates. ``ccw`` is each face's orientation in the image.
+
+    A face lies left of its edge lo -> hi when it runs counter-clockwise with lo before hi
+    (or clockwise with hi before lo). The faces are visible ones, whose area is far above
+    rounding (FACE_AREA_EPS), so that side is their orientation's, whichever corner
+    measures it.
+    """
     a = faces.ravel()
-    b = np.roll(faces, -1, axis=1).ravel()
-    c = np.roll(faces, -2, axis=1).ravel()
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    side = np.sign(_cross(points[hi] - points[lo], points[c] - points[lo]))
-    keys, inverse = np.unique(lo * (int(points.shape[0]) + 1) + hi, return_inverse=True)
-    pos = np.bincount(inverse, weights=side > 0, minlength=len(keys)) > 0
-    neg = np.bincount(inverse, weights=side < 0, minlength=len(keys)) > 0
-    first = np.zeros(len(keys), np.int64)
-    first[inverse[::-1]] = np.arange(len(inverse))[::-1]
-    keep = ~(pos & neg)
-    return np.stack([lo[first[keep]], hi[first[keep]]], axis=1)
+    b = faces[:, [1, 2, 0]].ravel()
+    left = np.repeat(ccw, 3) == (a < b)
+    width = int(points.shape[0]) + 1
+    # edge key times 4 plus 1 (a face on its left) or 2 (on its right): one sort groups
+    # the edges with their sides in ascending order
+    coded = np.sort((np.minimum(a, b) * width + np.maximum(a, b)) * 4 + np.where(left, 1, 2))
+    key = coded >> 2
+    starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    ends = np.append(starts[1:], len(key)) - 1
+    both = ((coded[starts] & 3) == 1) & ((coded[ends] & 3) == 2)
+    edge = key[starts[~both]]
+    return np.stack([edge // width, edge % width], axis=1)
 
 
 def _covered(probes: NDArray[np.object_], points: F64, faces: I64) -> NDArray[np.bool_]:
@@ -124,8 +135,9 @@ def _covered_near(q: F64, points: F64, faces: I64) -> NDArray[np.bool_]:
     k = min(NEAR_VERTICES, len(used))
     _, near = cKDTree(points[used]).query(q, k=k)
     near = used[np.asarray(near).reshape(len(q), k)]
-    order = np.argsort(faces.ravel(), kind="stable")
-    start = np.searchsorted(faces.ravel()[order], np.arange(len(points) + 1))
+    corners = faces.ravel()
+    order = _stable_argsort(corners, len(points))
+    start = np.searchsorted(corners[order], np.arange(len(points) + 1))
     verts = near.ravel()
     counts = start[verts + 1] - start[verts]
     probe = np.repeat(np.repeat(np.arange(len(q)), k), counts)
@@ -135,6 +147,15 @@ def _covered_near(q: F64, points: F64, faces: I64) -> NDArray[np.bool_]:
     covered = np.zeros(len(q), bool)
     covered[probe[hit]] = True
     return covered
+
+
+def _stable_argsort(values: I64, bound: int) -> I64:
+    """np.argsort(values, kind="stable") of integers in [0, bound): one sort of the
+    distinct keys value * len + index (no argsort)."""
+    n = len(values)
+    if bound * max(n, 1) >= 2**62:
+        return np.asarray(np.argsort(values, kind="stable"), np.int64)
+    return np.asarray(np.sort(values * np.int64(n) + np.arange(n)) % max(n, 1), np.int64)
 
 
 def _covered_exhaustive(q: F64, tri: F64) -> NDArray[np.bool_]:

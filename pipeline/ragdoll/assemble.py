@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from autoragdoll.pipeline import geometry
 from autoragdoll.pipeline.errors import DegenerateSkeleton
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.ragdoll import fit as fitting
@@ -96,7 +97,8 @@ class _UnitFrame:
     @staticmethod
     def of(mesh: Mesh) -> _UnitFrame:
         v = np.asarray(mesh.vertices, np.float64)
-        return _UnitFrame(v.min(axis=0), max(float(np.ptp(v, axis=0).max()), EPS))
+        lo, hi = geometry.bounds(v)
+        return _UnitFrame(lo, max(float((hi - lo).max()), EPS))
 
     def unit(self, xyz: F64) -> F64:
         return np.round((np.asarray(xyz, np.float64) - self.origin) / self.size, UNIT_DIGITS)
@@ -123,7 +125,7 @@ def _fit_and_separate(
     pts, label = fitting.fit_points(mesh, skel, owner, rng)
     n_vert = min(int((owner >= 0).sum()), fitting.MAX_FIT_VERTICES)
     joints, groups = fitting.segments(label)
-    scale = float(np.ptp(pts, axis=0).max())
+    scale = float(geometry.extent(pts).max())
     shape = shape_of(options.shape)
     fitted: dict[tuple[int, bytes], Fit] = {}  # a segment a merge left alone fits the same
 
@@ -214,9 +216,9 @@ def _density(own: F64, options: PipelineOptions, mesh_vol: float, closed: bool) 
 def mesh_volume(mesh: Mesh) -> float:
     """Enclosed volume of the rigged surface (signed tetrahedra, exact when closed; a
     near-closed surface with small holes gives a close value)."""
-    faces = mesh.faces[np.asarray(mesh.rig_mask, bool)[mesh.faces].all(axis=1)]
+    faces = mesh.faces[geometry.all_marked(np.asarray(mesh.rig_mask, bool), mesh.faces)]
     tri = np.asarray(mesh.vertices, np.float64)[faces]
-    tri = tri - tri.reshape(-1, 3).mean(axis=0)
+    tri = tri - geometry.column_means(tri.reshape(-1, 3))
     b, c = tri[:, 1], tri[:, 2]
     cross = np.stack([b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1], b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2],
                       b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]], axis=1)  # np.cross's own sums
