@@ -140,14 +140,16 @@ def run_pipeline(
         with timer.stage("physics_preview") as report:
             motion = preview.run(mesh, skel, doll, progress=report)
     with timer.stage("export"):
+        arrays = gltf.mesh_arrays(mesh, skel, skin)  # rigged.glb's and preview.glb's mesh
         artifacts = {
             "skeleton.json": documents.skeleton_json(skel),
             "ragdoll.json": ragdoll_json.to_json(doll, skel),
             "ragdoll.xml": mjcf.to_mjcf(doll, skel),
-            "rigged.glb": gltf.export_glb(mesh, skel, skin, doll, options=opts),
+            "rigged.glb": gltf.export_glb(mesh, skel, skin, doll, options=opts, arrays=arrays),
         }
         if motion is not None:
-            artifacts["preview.glb"] = gltf.export_preview_glb(mesh, skel, skin, motion)
+            artifacts["preview.glb"] = gltf.export_preview_glb(mesh, skel, skin, motion,
+                                                               arrays=arrays)
     diagnostics = _diagnostics(mesh, proj, tri, axis, curve, skel, doll)
     if motion is not None:
         diagnostics["physics_preview"] = motion.diagnostics

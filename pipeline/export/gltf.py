@@ -45,7 +45,7 @@ import pygltflib as g
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from autoragdoll.pipeline import glb
+from autoragdoll.pipeline import geometry, glb
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     F64,
@@ -77,15 +77,49 @@ MIN_SHAPE_SIZE = 1e-9  # smallest extent a collider shape may have (degenerate s
 
 
 
+@dataclass(frozen=True, slots=True)
+class MeshArrays:
+    """The skinned mesh's glTF vertex attributes and indices (rigged.glb and preview.glb
+    carry the same ones): positions and unit normals in the glTF frame, uv (v down),
+    four joints and float32 weights per vertex, and the triangle indices."""
+
+    positions: NDArray[np.float32]
+    normals: NDArray[np.float32]
+    uv: NDArray[np.float32] | None
+    joints: NDArray[Any]
+    weights: NDArray[np.float32]
+    indices: NDArray[Any]
+
+
+def mesh_arrays(mesh: Mesh, skel: Skeleton, skin: SkinWeights) -> MeshArrays:
+    """The glTF arrays of ``mesh`` skinned to ``skel`` by ``skin``."""
+    rot = up_rotation(np.asarray(mesh.up, np.float64))
+    verts = (np.asarray(mesh.vertices, np.float64) @ rot.T).astype(np.float32)
+    uv = None
+    if mesh.uv is not None:
+        uv64 = np.asarray(mesh.uv, np.float64).copy()
+        uv64[:, 1] = 1.0 - uv64[:, 1]  # OBJ/trimesh v points up, glTF v points down
+        uv = uv64.astype(np.float32)
+    joint_type = np.uint8 if len(skel.names) <= MAX_UBYTE_JOINTS else np.uint16
+    joints64, weights = float32_weights(np.asarray(skin.joints, np.int64), skin.weights)
+    index_type = np.uint16 if len(verts) < np.iinfo(np.uint16).max else np.uint32
+    return MeshArrays(
+        positions=verts, normals=_unit_normals(mesh.normals, rot), uv=uv,
+        joints=joints64.astype(joint_type), weights=weights,
+        indices=np.asarray(mesh.faces, np.int64).reshape(-1).astype(index_type))
+
+
 def export_glb(
-    mesh: Mesh, skel: Skeleton, skin: SkinWeights, doll: Ragdoll, *, options: PipelineOptions
+    mesh: Mesh, skel: Skeleton, skin: SkinWeights, doll: Ragdoll, *, options: PipelineOptions,
+    arrays: MeshArrays | None = None,
 ) -> bytes:
-    """The rigged GLB of ``mesh`` skinned to ``skel`` by ``skin``, with ``doll`` embedded."""
+    """The rigged GLB of ``mesh`` skinned to ``skel`` by ``skin``, with ``doll`` embedded;
+    ``arrays`` are :func:`mesh_arrays` of the same, when already made."""
     rot = up_rotation(np.asarray(mesh.up, np.float64))
     doc = _Document()
     positions = np.asarray(skel.positions, np.float64) @ rot.T
     joint_nodes = _add_skeleton(doc, skel, positions)
-    _add_mesh(doc, mesh, skin, rot, joint_nodes, positions)
+    _add_mesh(doc, mesh, arrays or mesh_arrays(mesh, skel, skin), joint_nodes, positions)
     if doll.bodies:
         _add_ragdoll(doc, doll, rot, joint_nodes, positions)
     if options.test_animation:
@@ -157,7 +191,8 @@ class _Document:
                          count=int(array.shape[0]), type=kind)
         if bounds:
             flat = array.reshape(len(array), -1)
-            acc.min, acc.max = _floats(flat.min(axis=0)), _floats(flat.max(axis=0))
+            lo, hi = geometry.bounds(flat)
+            acc.min, acc.max = _floats(lo), _floats(hi)
         self.gltf.accessors.append(acc)
         return len(self.gltf.accessors) - 1
 
@@ -224,37 +259,37 @@ def float32_weights(joints: NDArray[np.int64], weights: F64) -> tuple[NDArray[np
 
 def _unit_normals(normals: F64, rot: F64) -> NDArray[np.float32]:
     n = np.asarray(normals, np.float64) @ rot.T
-    length = np.linalg.norm(n, axis=1, keepdims=True)
+    length = _lengths(n)
     n = np.where(length > 0.0, n / np.where(length > 0.0, length, 1.0), UP)
     n32 = n.astype(np.float32)
-    return np.asarray(n32 / np.linalg.norm(n32, axis=1, keepdims=True), np.float32)
+    return np.asarray(n32 / _lengths(n32), np.float32)
 
 
-def _add_mesh(doc: _Document, mesh: Mesh, skin: SkinWeights, rot: F64,
-              joint_nodes: list[int], positions: F64) -> None:
+def _lengths(v: NDArray[Any]) -> NDArray[Any]:
+    """np.linalg.norm(v, axis=1, keepdims=True) of (n, 3) v in its own dtype (the same
+    sums in the same order, without numpy's slow reduction over a 3-wide axis)."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    out: NDArray[Any] = np.sqrt(x * x + y * y + z * z)[:, None]
+    return out
+
+
+def _add_mesh(doc: _Document, mesh: Mesh, arrays: MeshArrays, joint_nodes: list[int],
+              positions: F64) -> None:
     """The skinned mesh, its material and skin, on a scene-root node."""
-    verts = (np.asarray(mesh.vertices, np.float64) @ rot.T).astype(np.float32)
-    faces = np.asarray(mesh.faces, np.int64)
     attrs = g.Attributes(
-        POSITION=doc.accessor(verts, kind=g.VEC3, target=g.ARRAY_BUFFER, vertex_attribute=True,
-                              bounds=True),
-        NORMAL=doc.accessor(_unit_normals(mesh.normals, rot), kind=g.VEC3, target=g.ARRAY_BUFFER,
+        POSITION=doc.accessor(arrays.positions, kind=g.VEC3, target=g.ARRAY_BUFFER,
+                              vertex_attribute=True, bounds=True),
+        NORMAL=doc.accessor(arrays.normals, kind=g.VEC3, target=g.ARRAY_BUFFER,
                             vertex_attribute=True),
     )
-    if mesh.uv is not None:
-        uv = np.asarray(mesh.uv, np.float64).copy()
-        uv[:, 1] = 1.0 - uv[:, 1]  # OBJ/trimesh v points up, glTF v points down
-        attrs.TEXCOORD_0 = doc.accessor(uv.astype(np.float32), kind=g.VEC2,
-                                        target=g.ARRAY_BUFFER, vertex_attribute=True)
-    joint_type = np.uint8 if len(joint_nodes) <= MAX_UBYTE_JOINTS else np.uint16
-    joints64, weights = float32_weights(np.asarray(skin.joints, np.int64), skin.weights)
-    joints = joints64.astype(joint_type)
-    attrs.JOINTS_0 = doc.accessor(joints, kind=g.VEC4, target=g.ARRAY_BUFFER, vertex_attribute=True)
-    attrs.WEIGHTS_0 = doc.accessor(weights, kind=g.VEC4, target=g.ARRAY_BUFFER,
+    if arrays.uv is not None:
+        attrs.TEXCOORD_0 = doc.accessor(arrays.uv, kind=g.VEC2, target=g.ARRAY_BUFFER,
+                                        vertex_attribute=True)
+    attrs.JOINTS_0 = doc.accessor(arrays.joints, kind=g.VEC4, target=g.ARRAY_BUFFER,
+                                  vertex_attribute=True)
+    attrs.WEIGHTS_0 = doc.accessor(arrays.weights, kind=g.VEC4, target=g.ARRAY_BUFFER,
                                    vertex_attribute=True)
-    index_type = np.uint16 if len(verts) < np.iinfo(np.uint16).max else np.uint32
-    indices = doc.accessor(faces.reshape(-1).astype(index_type), kind=g.SCALAR,
-                           target=g.ELEMENT_ARRAY_BUFFER)
+    indices = doc.accessor(arrays.indices, kind=g.SCALAR, target=g.ELEMENT_ARRAY_BUFFER)
     doc.gltf.materials.append(_material(mesh))
     doc.gltf.meshes.append(g.Mesh(name="body", primitives=[
         g.Primitive(attributes=attrs, indices=indices, material=0, mode=g.TRIANGLES)]))
@@ -502,15 +537,16 @@ def _collision_filters(doll: Ragdoll) -> list[dict[str, Any]]:
 
 
 def export_preview_glb(mesh: Mesh, skel: Skeleton, skin: SkinWeights,
-                       preview: PhysicsPreview) -> bytes:
+                       preview: PhysicsPreview, *, arrays: MeshArrays | None = None) -> bytes:
     """preview.glb: the skinned mesh and joints of rigged.glb with the physics preview as
     the animation ``ragdoll_drop`` (a rotation and a translation channel per joint), and
-    no physics extensions, so any glTF viewer plays the recorded fall as it is."""
+    no physics extensions, so any glTF viewer plays the recorded fall as it is; ``arrays``
+    as for :func:`export_glb`."""
     rot = up_rotation(np.asarray(mesh.up, np.float64))
     doc = _Document()
     positions = np.asarray(skel.positions, np.float64) @ rot.T
     joint_nodes = _add_skeleton(doc, skel, positions)
-    _add_mesh(doc, mesh, skin, rot, joint_nodes, positions)
+    _add_mesh(doc, mesh, arrays or mesh_arrays(mesh, skel, skin), joint_nodes, positions)
     _add_preview_animation(doc, skel, preview, rot, joint_nodes)
     return doc.to_glb()
 
@@ -560,6 +596,7 @@ def read_json(data: bytes) -> dict[str, Any]:
     return glb.read_json(data)
 
 
-__all__ = ["export_glb", "export_preview_glb", "preview_local_poses", "up_rotation",
+__all__ = ["MeshArrays", "export_glb", "export_preview_glb", "mesh_arrays", "preview_local_poses",
+           "up_rotation",
            "inverse_bind_matrices", "float32_weights",
            "limb_joints", "wave_axis", "collider_shape", "constraint_frame", "read_json"]
