@@ -19,7 +19,7 @@ from typing import Any
 import networkx as nx
 import numpy as np
 
-from autoragdoll.pipeline.geometry import rigged_faces
+from autoragdoll.pipeline.geometry import rigged_faces, row_norms
 from autoragdoll.pipeline.results import F64, ChordalAxis, CurveSkeleton, Mesh
 
 # Shares of a limb's arc length (root -> tip) where a bend may be taken as its middle joint.
@@ -170,7 +170,7 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     crotch = _crotch_height(mesh, legs, float(spine.points[0] @ up), up)
     if crotch is not None:
         legs = [_raised_hip(lg, crotch, up) for lg in legs]
-    placed = [_place_leg(lg, verts, up, across, ground, height, leg_r) for lg in legs]
+    placed = [_place_leg(lg, verts, heights, up, across, ground, height, leg_r) for lg in legs]
     forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
     left = unit(np.cross(up, forward))
     order_legs = sorted(range(2), key=lambda i: -float((legs[i].points[-1]) @ left))
@@ -269,14 +269,15 @@ class _Leg:
     foot_points: F64  # (m, 3) mesh vertices of the foot
 
 
-def _place_leg(leg: LimbPath, verts: F64, up: F64, across: F64, ground: float, height: float,
-               leg_r: float) -> _Leg:
-    """Hip, knee and ankle of one leg, and the foot's vertices below the ankle."""
+def _place_leg(leg: LimbPath, verts: F64, heights: F64, up: F64, across: F64, ground: float,
+               height: float, leg_r: float) -> _Leg:
+    """Hip, knee and ankle of one leg, and the foot's vertices below the ankle (``heights``
+    is ``verts @ up``)."""
     limb = leg.after_root()
     thigh = limb.points[0]
     tip = limb.points[-1]
-    near = np.linalg.norm(horizontal(verts - tip, up), axis=1) <= LEG_REACH * leg_r + 1e-12
-    foot_v = verts[near & (verts @ up <= ground + SHIN_SLICES[1] * height)]
+    near = row_norms(horizontal(verts - tip, up)) <= LEG_REACH * leg_r + 1e-12
+    foot_v = verts[near & (heights <= ground + SHIN_SLICES[1] * height)]
     ankle_h = _ankle_height(foot_v, up, across, ground, height)
     ankle = point_at_height(limb, ground + ankle_h, up)
     knee = middle(limb, 0.0, _arc_at(limb, ankle), KNEE_SHARE)

@@ -54,8 +54,8 @@ def raycast(mesh: Mesh, proj: Projection, axis: ChordalAxis,
     ends: list[tuple[int, int]] = []
     split = 0
     copies: list[tuple[int, int]] = []
-    for b, pts2 in enumerate(axis.branches):
-        first, second, two = _intervals(rig, proj, pts2)
+    for b, (pts2, (first, second, two)) in enumerate(
+            zip(axis.branches, _intervals(rig, proj, list(axis.branches)), strict=True)):
         depth = _fill_missing(first)
         p3 = _to_world(proj, pts2, depth)
         a, z = (int(x) for x in axis.branch_nodes[b])
@@ -125,33 +125,41 @@ def second_projection(mesh: Mesh, proj: Projection, rough: CurveSkeleton,
 # ----------------------------------------------------------------------------- helpers
 
 
-def _intervals(rig: RigSurface, proj: Projection, pts2: F64) -> tuple[F64, F64, F64]:
-    """Per point: middle depth of the first and of the last interval, and whether two exist.
+def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
+               ) -> list[tuple[F64, F64, F64]]:
+    """Per point of each branch: middle depth of the first and of the last interval, and
+    whether two exist.
 
-    Returns (first (k,), second (k,), two (k,) bool); NaN where a ray misses.
+    Returns (first (k,), second (k,), two (k,) bool) per branch; NaN where a ray misses.
+    One ray per point, cast along the view direction from in front of the whole mesh; all
+    branches' rays go in one query (each ray's hits do not depend on the others).
     """
     u, v, d = proj.basis
     lo = float(proj.depth.min()) - 1.0 - float(np.ptp(proj.depth))
+    pts2 = np.concatenate(branches) if branches else np.zeros((0, 2))
     origins = pts2[:, :1] * u + pts2[:, 1:2] * v + lo * d
     dirs = np.broadcast_to(d, origins.shape)
     ray, loc = rig.all_hits(origins, np.ascontiguousarray(dirs))
     k = len(pts2)
     first, second = np.full(k, np.nan), np.full(k, np.nan)
     two = np.zeros(k, bool)
-    if len(ray) == 0:
-        return first, second, two
-    t = loc @ d
-    order = np.lexsort((t, ray))
-    ray, t = ray[order], t[order]
-    for i in np.unique(ray):
-        hits = _dedupe(t[ray == i])
-        if len(hits) < 2:
-            continue
-        first[i] = 0.5 * (hits[0] + hits[1])
-        if len(hits) >= 4 and hits[2] - hits[1] > GAP_SHARE * (hits[1] - hits[0]):
-            second[i] = 0.5 * (hits[-2] + hits[-1])
-            two[i] = True
-    return first, second, two
+    if len(ray):
+        t = loc @ d
+        order = np.lexsort((t, ray))
+        ray, t = ray[order], t[order]
+        starts = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]]))
+        stops = np.append(starts[1:], len(ray))
+        for i, a, z in zip(ray[starts].tolist(), starts.tolist(), stops.tolist(), strict=True):
+            hits = _dedupe(t[a:z])
+            if len(hits) < 2:
+                continue
+            first[i] = 0.5 * (hits[0] + hits[1])
+            if len(hits) >= 4 and hits[2] - hits[1] > GAP_SHARE * (hits[1] - hits[0]):
+                second[i] = 0.5 * (hits[-2] + hits[-1])
+                two[i] = True
+    cuts = np.cumsum([len(b) for b in branches])[:-1]
+    return list(zip(np.split(first, cuts), np.split(second, cuts), np.split(two, cuts),
+                    strict=True))
 
 
 def _dedupe(t: F64, eps: float = 1e-9) -> F64:

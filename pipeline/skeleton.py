@@ -18,7 +18,13 @@ from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline import biped_template, bone_names, classification, quadruped_template
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.geometry import RigSurface, closest_point, is_watertight, segment_distance
+from autoragdoll.pipeline.geometry import (
+    RigSurface,
+    closest_point,
+    extent,
+    is_watertight,
+    segment_distance,
+)
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     F64,
@@ -109,7 +115,7 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
                      joints.branch_joints, joints.node_joint)
     positions = joints.positions[order]
     vj = _vertex_joints(mesh, decomposition, joints, parent)
-    vertex_joint = np.array([remap[j] for j in vj], np.int64) if len(vj) else vj
+    vertex_joint = _renumber(vj, remap)
     diag = {
         "joints": len(order),
         "root": names[0],
@@ -688,7 +694,7 @@ def _vertex_joints(mesh: Mesh, decomposition: Decomposition, joints: _Joints,
     head, tail = joints.positions[bones_arr[:, 0]], joints.positions[bones_arr[:, 1]]
     bb = np.array(bone_branch, np.int64)
     out = np.full(len(mesh.vertices), -1, np.int64)
-    size = max(float(np.ptp(mesh.vertices, axis=0).max()), 1e-300)
+    size = max(float(extent(mesh.vertices).max()), 1e-300)
     vb = decomposition.vertex_branch
     for k in np.unique(vb):
         idx = np.flatnonzero(vb == k)
@@ -701,6 +707,18 @@ def _vertex_joints(mesh: Mesh, decomposition: Decomposition, joints: _Joints,
                          TIE_DIGITS)
             out[part] = bones_arr[cand[np.argmin(d, axis=1)], 0]
     return out
+
+
+def _renumber(vj: I64, remap: dict[int, int]) -> I64:
+    """``[remap[j] for j in vj]`` as an int64 array (KeyError for a joint not in ``remap``)."""
+    if len(vj) == 0:
+        return vj
+    lut = np.full(max(max(remap), int(vj.max())) + 1, -1, np.int64)
+    lut[list(remap)] = list(remap.values())
+    out = lut[vj] if int(vj.min()) >= 0 else np.full(len(vj), -1, np.int64)
+    if (out < 0).any():
+        raise KeyError(int(vj[np.flatnonzero(out < 0)[0]]))
+    return np.asarray(out, np.int64)
 
 
 def _pull_inside(surface: RigSurface, positions: F64, axis_points: F64) -> F64:
