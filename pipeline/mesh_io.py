@@ -618,10 +618,51 @@ def _merge_by_position(
     verts: NDArray[np.float64], faces: NDArray[np.int64], uv: NDArray[np.float64] | None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64] | None]:
     """One vertex per distinct position (the first one's uv is kept)."""
-    unique, inverse = trimesh.grouping.unique_rows(verts, digits=MERGE_DIGITS, keep_order=True)
-    unique = np.asarray(unique, np.int64)
-    inverse = np.asarray(inverse, np.int64).reshape(-1)
+    unique, inverse = _unique_rows(verts)
     return verts[unique], inverse[faces], None if uv is None else uv[unique]
+
+
+_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F], np.uint64)  # odd multipliers
+
+
+def _unique_rows(verts: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """trimesh.grouping.unique_rows(verts, digits=MERGE_DIGITS, keep_order=True): the first
+    row of each distinct rounded position, in order, and each row's index among them.
+
+    The rounded rows (trimesh's own rounding) are grouped by one sort of a 64-bit mix of
+    their three integers, each group checked to hold one position; a mix shared by two
+    positions (never seen) falls back to trimesh's sort of the rows themselves.
+    """
+    n = len(verts)
+    rows = trimesh.grouping.float_to_int(verts, digits=MERGE_DIGITS)
+    if n == 0 or rows.ndim != 2 or rows.shape[1] != 3:
+        return _trimesh_unique_rows(verts)
+    u = np.ascontiguousarray(rows, np.int64).view(np.uint64)
+    with np.errstate(over="ignore"):  # a polynomial in the row's integers, modulo 2**64
+        key = ((u[:, 0] * _MIX[0] + u[:, 1]) * _MIX[1] + u[:, 2]).view(np.int64)
+    perm = np.argsort(key)
+    sk = key[perm]
+    start = np.concatenate([[True], sk[1:] != sk[:-1]])
+    starts = np.flatnonzero(start)
+    if len(starts) == n:  # every position distinct
+        return np.arange(n, dtype=np.int64), np.arange(n, dtype=np.int64)
+    group = np.cumsum(start) - 1  # group of each sorted row
+    later = np.flatnonzero(~start)  # sorted rows after their group's first: same position?
+    a, b = perm[later], perm[starts[group[later]]]
+    if not all(np.array_equal(rows[a, k], rows[b, k]) for k in range(rows.shape[1])):
+        return _trimesh_unique_rows(verts)
+    first = np.minimum.reduceat(perm, starts)  # first occurrence of each group
+    order = np.argsort(first)
+    rank = np.empty(len(first), np.int64)
+    rank[order] = np.arange(len(first))
+    inverse = np.empty(n, np.int64)
+    inverse[perm] = rank[group]
+    return np.asarray(first[order], np.int64), inverse
+
+
+def _trimesh_unique_rows(verts: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    unique, inverse = trimesh.grouping.unique_rows(verts, digits=MERGE_DIGITS, keep_order=True)
+    return np.asarray(unique, np.int64), np.asarray(inverse, np.int64).reshape(-1)
 
 
 def _face_cross(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:

@@ -260,3 +260,21 @@ def test_contains_matches_trimesh_on_closed_meshes() -> None:
     pts = lo + rng.random((400, 3)) * (hi - lo)
     for surface in _surfaces(closed):
         assert np.array_equal(surface.contains(pts), closed.contains(pts))
+
+
+def test_column_helpers_give_numpys_own_numbers() -> None:
+    """bounds/extent/row_norms/rows_all/all_marked/column_means: bit-identical to the numpy
+    reductions they stand for, on rows whose sums depend on the summation order."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 1000, 100_003):
+        v = (rng.standard_normal((n, 3)) * 10.0 ** rng.integers(-8, 8, (n, 3)))
+        lo, hi = geometry.bounds(v)
+        assert np.array_equal(lo, v.min(axis=0)) and np.array_equal(hi, v.max(axis=0))
+        assert np.array_equal(geometry.extent(v), np.ptp(v, axis=0))
+        assert np.array_equal(geometry.row_norms(v), np.linalg.norm(v, axis=1))
+        assert np.array_equal(geometry.column_means(v), v.mean(axis=0))
+        b = v > 0
+        assert np.array_equal(geometry.rows_all(b), b.all(axis=1))
+        faces = rng.integers(0, n, (2 * n, 3))
+        assert np.array_equal(geometry.all_marked(b[:, 0], faces), b[:, 0][faces].all(axis=1))
+    assert np.array_equal(geometry.bounds(np.ones((3, 2), np.float32))[0], np.ones(2, np.float32))

@@ -595,3 +595,26 @@ def test_skinned_bind_pose_matches_joints(name: str) -> None:
         assert np.all((joints >= lo - 0.02 * diag) & (joints <= hi + 0.02 * diag))
         distance, _ = tree.query(joints)
         assert np.median(distance) < 0.1 * diag  # 0.2-0.3 in a wrong frame
+
+
+def test_unique_rows_match_trimesh_with_and_without_duplicates(monkeypatch: pytest.MonkeyPatch
+                                                               ) -> None:
+    """The merge's grouping is trimesh.grouping.unique_rows(keep_order=True), bit for bit:
+    distinct rows, duplicates in any order, rows equal only after rounding, and colliding
+    keys (every key made equal to the z integer), which must fall back."""
+    rng = np.random.default_rng(5)
+    base = rng.random((20_000, 3))
+    dups = np.concatenate([base, base[rng.permutation(20_000)[:7_000]]])[rng.permutation(27_000)]
+    near = np.round(rng.random((5_000, 3)) * 4) / 4 + rng.standard_normal((5_000, 3)) * 1e-11
+    cases = [base, dups, near, base[:1], -base * 1e3]
+    for x in cases:
+        want = trimesh.grouping.unique_rows(x, digits=mesh_io.MERGE_DIGITS, keep_order=True)
+        got = mesh_io._unique_rows(x)
+        assert np.array_equal(got[0], np.asarray(want[0], np.int64))
+        assert np.array_equal(got[1], np.asarray(want[1], np.int64).reshape(-1))
+    monkeypatch.setattr(mesh_io, "_MIX", np.zeros(2, np.uint64))  # key = z only: collisions
+    grid = np.stack(np.meshgrid(*[np.arange(9) * 0.5] * 3), -1).reshape(-1, 3)
+    x = np.concatenate([grid, grid[::3]])
+    want = trimesh.grouping.unique_rows(x, digits=mesh_io.MERGE_DIGITS, keep_order=True)
+    got = mesh_io._unique_rows(x)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], np.asarray(want[1]).reshape(-1))

@@ -177,3 +177,39 @@ def test_outline_follows_rotation_scale_translation() -> None:
     proj = projection.run(moved, options=CONTOUR)
     other = silhouette.run(moved, proj, options=CONTOUR)
     assert abs(other.area / scale**2 - sil.area) < 0.01 * sil.area
+
+
+def _contour_edges_by_unique(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The contour edges by np.unique over half-edges, each side measured at its own edge."""
+    a = faces.ravel()
+    b = np.roll(faces, -1, axis=1).ravel()
+    c = np.roll(faces, -2, axis=1).ravel()
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    e, f = points[hi] - points[lo], points[c] - points[lo]
+    side = np.sign(e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0])
+    keys, inverse = np.unique(lo * (len(points) + 1) + hi, return_inverse=True)
+    pos = np.bincount(inverse, weights=side > 0, minlength=len(keys)) > 0
+    neg = np.bincount(inverse, weights=side < 0, minlength=len(keys)) > 0
+    keep = ~(pos & neg)
+    return np.stack([keys[keep] // (len(points) + 1), keys[keep] % (len(points) + 1)], axis=1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contour_edges_match_a_per_edge_side_test(seed: int) -> None:
+    """Contour candidates from the faces' orientation equal those from measuring each
+    half-edge's side, on a folded figure (front and back faces, silhouette edges)."""
+    mesh = samples.make("humanoid", segments=10).mesh
+    rot = Rotation.random(random_state=seed).as_matrix()
+    pts = (np.asarray(mesh.vertices) @ rot.T)[:, :2]
+    extent = float(np.ptp(pts, axis=0).max())
+    faces, area = silhouette._visible_faces(pts, np.asarray(mesh.faces, np.int64), extent)
+    got = silhouette._contour_edges(pts, faces, area > 0)
+    assert np.array_equal(got, _contour_edges_by_unique(pts, faces))
+    assert len(got) < 3 * len(faces) // 2  # interior edges dropped
+
+
+def test_stable_argsort_matches_numpy() -> None:
+    rng = np.random.default_rng(0)
+    for n, bound in ((0, 1), (1, 1), (50, 3), (100_000, 20_000)):
+        v = rng.integers(0, bound, n)
+        assert np.array_equal(silhouette._stable_argsort(v, bound), np.argsort(v, kind="stable"))
