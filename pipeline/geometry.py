@@ -97,12 +97,28 @@ def segment_params(points: F64, a: F64, b: F64) -> tuple[F64, F64]:
     a time (the same sums as ``np.linalg.norm``), without (p, s, 3) closest points."""
     ab = b - a
     length2 = np.maximum((ab * ab).sum(axis=1), TINY)
-    t = np.clip(np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / length2, 0.0, 1.0)
-    acc = np.zeros_like(t)
+    # the projection (points - a) . ab, one (p, s) plane per coordinate, summed as numpy's
+    # einsum("psk,sk->ps") sums its three products (the first and last, then the middle)
+    rel = [points[:, k, None] - a[None, :, k] for k in range(3)]
     for k in range(3):
-        dk = points[:, k, None] - (a[None, :, k] + t * ab[None, :, k])
-        acc += dk * dk
-    return np.sqrt(acc), t
+        rel[k] *= ab[None, :, k]
+    t = rel[0]
+    t += rel[2]
+    t += rel[1]
+    t /= length2
+    np.clip(t, 0.0, 1.0, out=t)
+    acc = np.empty_like(t)
+    dk = np.empty_like(t)
+    for k in range(3):
+        np.multiply(t, ab[None, :, k], out=dk)
+        dk += a[None, :, k]
+        np.subtract(points[:, k, None], dk, out=dk)
+        dk *= dk
+        if k == 0:
+            acc[...] = dk
+        else:
+            acc += dk
+    return np.sqrt(acc, out=acc), t
 
 
 def segment_distances(points: F64, a: F64, b: F64) -> tuple[F64, F64]:

@@ -698,13 +698,16 @@ def _vertex_normals(
         [np.bincount(corners, weights=np.repeat(cross[:, k], 3), minlength=n) for k in range(3)],
         axis=1,
     )
-    face_unit = cross / row_norms(cross)[:, None]
-    some_face = np.zeros(n, np.int64)
-    some_face[corners] = np.repeat(np.arange(len(faces)), 3)
     length = row_norms(summed)[:, None]
     ok = length[:, 0] > 0.0
-    out = face_unit[some_face]
-    out[ok] = summed[ok] / length[ok]
+    out = summed / np.where(ok[:, None], length, 1.0)
+    bad = np.flatnonzero(~ok)
+    if len(bad):  # the last incident face's unit normal (0 for an unreferenced vertex)
+        at = np.flatnonzero(~ok[corners])
+        some_face = np.zeros(n, np.int64)
+        np.maximum.at(some_face, corners[at], at // 3)
+        f = some_face[bad]
+        out[bad] = cross[f] / row_norms(cross[f])[:, None]
     return np.asarray(out, np.float64)
 
 

@@ -52,16 +52,33 @@ def run(mesh: Mesh, proj: Projection, *, options: PipelineOptions) -> Silhouette
     extent = float(geometry.extent(pts[used]).max()) if len(used) else 0.0
     if not extent > 0:
         raise DegenerateSilhouette("the rigged part projects to a single point", stage=STAGE)
+    trees = _VertexTrees(pts)
     if options.silhouette == "alpha":
         sample = _projected_samples(mesh, faces, proj, np.random.default_rng(options.seed))
         geom, alpha = alpha_shape(sample)
     else:
-        geom, alpha = contour_outline(pts, faces, extent), 0.0
+        geom, alpha = contour_outline(pts, faces, extent, trees), 0.0
     geom = _clean(geom, extent)
-    return _assemble(geom, pts[used], used, options.silhouette, alpha)
+    return _assemble(geom, trees.over(used), used, options.silhouette, alpha)
 
 
-def contour_outline(points: F64, faces: I64, extent: float) -> shapely.Geometry:
+class _VertexTrees:
+    """A k-d tree over some of the projected vertices (sorted ids), kept for the next ask
+    of the same ids (the faces seen not edge-on usually use every rigged vertex)."""
+
+    def __init__(self, points: F64) -> None:
+        self.points = points
+        self._used: I64 | None = None
+        self._tree: cKDTree | None = None
+
+    def over(self, used: I64) -> cKDTree:
+        if self._tree is None or self._used is None or not np.array_equal(used, self._used):
+            self._used, self._tree = used, cKDTree(self.points[used])
+        return self._tree
+
+
+def contour_outline(points: F64, faces: I64, extent: float,
+                    trees: _VertexTrees | None = None) -> shapely.Geometry:
     """Exact union of the projected triangles ``points[faces]`` as a (Multi)Polygon."""
     faces, area = _visible_faces(points, faces, extent)
     if len(faces) == 0:
@@ -73,7 +90,8 @@ def contour_outline(points: F64, faces: I64, extent: float) -> shapely.Geometry:
     cells = cells[shapely.area(cells) > 0]
     if len(cells) == 0:
         raise DegenerateSilhouette("the contour edges enclose no area", stage=STAGE)
-    inside = _covered(shapely.point_on_surface(cells), points, faces)
+    inside = _covered(shapely.point_on_surface(cells), points, faces,
+                      trees if trees is not None else _VertexTrees(points))
     return shapely.coverage_union_all(cells[inside])
 
 
@@ -115,25 +133,26 @@ def _contour_edges(points: F64, faces: I64, ccw: NDArray[np.bool_]) -> I64:
     return np.stack([edge // width, edge % width], axis=1)
 
 
-def _covered(probes: NDArray[np.object_], points: F64, faces: I64) -> NDArray[np.bool_]:
+def _covered(probes: NDArray[np.object_], points: F64, faces: I64, trees: _VertexTrees
+             ) -> NDArray[np.bool_]:
     """Whether each probe point lies in some projected face.
 
     Faces around the probe's nearest vertices are tried first; probes left uncovered
     (holes, or faces much larger than their neighbours) get an exhaustive box search.
     """
     q = shapely.get_coordinates(probes)
-    covered = _covered_near(q, points, faces)
+    covered = _covered_near(q, points, faces, trees)
     rest = np.flatnonzero(~covered)
     if len(rest):
         covered[rest] = _covered_exhaustive(q[rest], points[faces])
     return covered
 
 
-def _covered_near(q: F64, points: F64, faces: I64) -> NDArray[np.bool_]:
+def _covered_near(q: F64, points: F64, faces: I64, trees: _VertexTrees) -> NDArray[np.bool_]:
     """Probe-in-face test against the faces incident to each probe's nearest vertices."""
     used = used_vertices(faces, len(points))
     k = min(NEAR_VERTICES, len(used))
-    _, near = cKDTree(points[used]).query(q, k=k)
+    _, near = trees.over(used).query(q, k=k)
     near = used[np.asarray(near).reshape(len(q), k)]
     corners = faces.ravel()
     order = _stable_argsort(corners, len(points))
@@ -304,10 +323,10 @@ def _clean(geom: shapely.Geometry, extent: float) -> shapely.Geometry:
     return shapely.MultiPolygon(kept) if len(kept) > 1 else kept[0]
 
 
-def _assemble(geom: shapely.Geometry, used_pts: F64, used: I64, method: str,
+def _assemble(geom: shapely.Geometry, tree: cKDTree, used: I64, method: str,
               alpha: float) -> Silhouette:
-    """Split the outline into oriented rings and attach the nearest vertex of each point."""
-    tree = cKDTree(used_pts)
+    """Split the outline into oriented rings and attach the nearest vertex (of ``used``, the
+    points of ``tree``) of each point."""
     rings, ring_poly, holes, ring_vertex = [], [], [], []
     for k, poly in enumerate(shapely.get_parts(geom)):
         poly = shapely.orient_polygons(poly)

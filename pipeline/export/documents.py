@@ -50,6 +50,9 @@ def _int_list(values: Any, pad: str) -> str:
     inner = "\n" + pad + " " * INDENT
     if values.dtype.kind == "b":
         items = np.where(values, "true", "false").tolist()
+    elif int(values.min()) >= 0 and int(values.max()) < len(values):  # labels: a table of texts
+        table = np.array([str(i) for i in range(int(values.max()) + 1)], dtype=object)
+        items = table[values].tolist()
     else:
         items = list(map(str, values.tolist()))
     return "[" + inner + ("," + inner).join(items) + "\n" + pad + "]"

@@ -102,8 +102,8 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     rigged = np.flatnonzero(owner >= 0)
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
-    tri = verts[faces]
-    area = row_norms(geometry.cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    v0 = verts[faces[:, 0]]
+    area = row_norms(geometry.cross_rows(verts[faces[:, 1]] - v0, verts[faces[:, 2]] - v0))
     if len(faces) == 0 or float(area.sum()) <= EPS:
         return verts[rigged], owner[rigged]
     # Its own draw order (faces by rng.choice, then barycentrics): the fitted bodies, and the
@@ -113,7 +113,7 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     flip = w.sum(axis=1) > 1.0
     w[flip] = 1.0 - w[flip]
     bary = np.column_stack([1.0 - w.sum(axis=1), w])
-    samples = np.einsum("sk,skd->sd", bary, tri[face])
+    samples = np.einsum("sk,skd->sd", bary, verts[faces[face]])
     cand = owner[faces[face]]
     label = cand[:, 0].copy()
     mixed = np.flatnonzero((cand[:, 1] != cand[:, 0]) | (cand[:, 2] != cand[:, 0]))

@@ -22,6 +22,7 @@ def test_long_arrays_render_as_json_dumps_does() -> None:
         {"a": {"b": [1, {"c": np.arange(300, dtype=np.int32)}]}, "mask": rng.random(400) > 0.5},
         {"empty": np.zeros(0, np.int64), "bytes": np.arange(300, dtype=np.uint8)},
         np.arange(1000),
+        {"labels": rng.integers(0, 40, 5000), "u16": rng.integers(0, 300, 700).astype(np.uint16)},
     ]
     for doc in docs:
         assert documents.dumps(doc) == _reference(doc)

@@ -618,3 +618,29 @@ def test_unique_rows_match_trimesh_with_and_without_duplicates(monkeypatch: pyte
     want = trimesh.grouping.unique_rows(x, digits=mesh_io.MERGE_DIGITS, keep_order=True)
     got = mesh_io._unique_rows(x)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], np.asarray(want[1]).reshape(-1))
+
+
+def test_vertex_normals_where_faces_cancel_take_the_last_incident_face() -> None:
+    """Area-weighted normals; a vertex whose faces cancel (a doubled, flipped sheet) gets
+    the unit normal of the last face that uses it, an unused one that of face 0: the
+    numbers of scattering every face onto its corners in order."""
+    rng = np.random.default_rng(2)
+    verts = rng.random((40, 3))
+    faces = rng.integers(0, 30, (60, 3))
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
+                  & (faces[:, 0] != faces[:, 2])]
+    faces = np.concatenate([faces, [[30, 31, 32], [30, 32, 31], [33, 34, 35]],
+                            [[33, 35, 34], [35, 36, 37]]])
+    cross = mesh_io._face_cross(verts, faces)
+    corners = faces.reshape(-1)
+    summed = np.stack([np.bincount(corners, weights=np.repeat(cross[:, k], 3), minlength=40)
+                       for k in range(3)], axis=1)
+    some_face = np.zeros(40, np.int64)
+    some_face[corners] = np.repeat(np.arange(len(faces)), 3)
+    length = np.linalg.norm(summed, axis=1, keepdims=True)
+    want = (cross / np.linalg.norm(cross, axis=1, keepdims=True))[some_face]
+    ok = length[:, 0] > 0
+    want[ok] = summed[ok] / length[ok]
+    got = mesh_io._vertex_normals(40, faces, cross)
+    assert (~ok).sum() >= 4  # 30-32 cancel, 33 and 34 cancel, 38-39 unused
+    assert np.array_equal(got, want)
