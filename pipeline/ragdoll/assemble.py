@@ -217,12 +217,18 @@ def mesh_volume(mesh: Mesh) -> float:
     """Enclosed volume of the rigged surface (signed tetrahedra, exact when closed; a
     near-closed surface with small holes gives a close value)."""
     faces = mesh.faces[geometry.all_marked(np.asarray(mesh.rig_mask, bool), mesh.faces)]
-    tri = np.asarray(mesh.vertices, np.float64)[faces]
-    tri = tri - geometry.column_means(tri.reshape(-1, 3))
-    b, c = tri[:, 1], tri[:, 2]
-    cross = np.stack([b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1], b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2],
-                      b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]], axis=1)  # np.cross's own sums
-    return abs(float(np.einsum("ij,ij->i", tri[:, 0], cross).sum()) / 6.0)
+    if len(faces) == 0:
+        return 0.0
+    v = np.asarray(mesh.vertices, np.float64)
+    # one (m, 3) corner table per coordinate, centred on the mean corner (each coordinate's
+    # corners summed in order, face after face, as numpy sums the (3m, 3) corner rows)
+    x, y, z = (xk - np.cumsum(xk.ravel())[-1] / xk.size for xk in (v[:, k][faces] for k in range(3)))
+    cx = y[:, 1] * z[:, 2] - z[:, 1] * y[:, 2]  # b x c, b and c the 2nd and 3rd corners:
+    cy = z[:, 1] * x[:, 2] - x[:, 1] * z[:, 2]  # np.cross's own sums
+    cz = x[:, 1] * y[:, 2] - y[:, 1] * x[:, 2]
+    # a . (b x c) with einsum's order of the three products (first and last, then middle)
+    dots = (x[:, 0] * cx + z[:, 0] * cz) + y[:, 0] * cy
+    return abs(float(dots.sum()) / 6.0)
 
 
 def _quat(axes: F64) -> F64:
