@@ -726,7 +726,7 @@ def _components(
     n: int, faces: NDArray[np.int64], face_area: NDArray[np.float64]
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Per-vertex body label (0 = largest area) and each body's surface area."""
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])  # (2, 0) joins nothing new
     graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
     count, labels = connected_components(graph, directed=False)
     raw = np.asarray(labels, np.int64)

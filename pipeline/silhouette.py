@@ -144,7 +144,7 @@ def _covered(probes: NDArray[np.object_], points: F64, faces: I64, trees: _Verte
     covered = _covered_near(q, points, faces, trees)
     rest = np.flatnonzero(~covered)
     if len(rest):
-        covered[rest] = _covered_exhaustive(q[rest], points[faces])
+        covered[rest] = _covered_exhaustive(q[rest], points, faces)
     return covered
 
 
@@ -177,29 +177,31 @@ def _stable_argsort(values: I64, bound: int) -> I64:
     return np.asarray(np.sort(values * np.int64(n) + np.arange(n)) % max(n, 1), np.int64)
 
 
-def _covered_exhaustive(q: F64, tri: F64) -> NDArray[np.bool_]:
+def _covered_exhaustive(q: F64, points: F64, faces: I64) -> NDArray[np.bool_]:
     """Probe-in-face test against every face whose bounding box holds the probe."""
+    corner = [points[faces[:, k]] for k in range(3)]
+    lo = np.minimum(np.minimum(corner[0], corner[1]), corner[2])  # the faces' boxes
+    hi = np.maximum(np.maximum(corner[0], corner[1]), corner[2])
     if len(q) > EXHAUSTIVE_TREE_MIN:
-        lo, hi = tri.min(axis=1), tri.max(axis=1)
         boxes = shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1])
         face_idx, probe_idx = shapely.STRtree(shapely.points(q)).query(boxes)
-        hit = _in_triangle(q[probe_idx], tri[face_idx])
+        hit = _in_triangle(q[probe_idx], points[faces[face_idx]])
         covered = np.zeros(len(q), bool)
         covered[probe_idx[hit]] = True
         return covered
-    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    (x0, y0), (x1, y1) = (np.ascontiguousarray(b.T) for b in (lo, hi))
     out = np.zeros(len(q), bool)
     for i, p in enumerate(q):
-        cand = np.flatnonzero(((lo <= p) & (hi >= p)).all(axis=1))
-        out[i] = bool(_in_triangle(np.broadcast_to(p, (len(cand), 2)), tri[cand]).any())
+        cand = np.flatnonzero((x0 <= p[0]) & (y0 <= p[1]) & (x1 >= p[0]) & (y1 >= p[1]))
+        out[i] = bool(_in_triangle(np.broadcast_to(p, (len(cand), 2)),
+                                   points[faces[cand]]).any())
     return out
 
 
 def _in_triangle(p: F64, tri: F64) -> NDArray[np.bool_]:
     """Whether points (k, 2) lie in (or on) triangles (k, 3, 2) of either orientation."""
     d = [_cross(tri[:, (i + 1) % 3] - tri[:, i], p - tri[:, i]) for i in range(3)]
-    s = np.stack(d, axis=1)
-    out = np.logical_or((s >= 0).all(axis=1), (s <= 0).all(axis=1))
+    out = ((d[0] >= 0) & (d[1] >= 0) & (d[2] >= 0)) | ((d[0] <= 0) & (d[1] <= 0) & (d[2] <= 0))
     return np.asarray(out, dtype=np.bool_)
 
 

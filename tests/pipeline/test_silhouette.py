@@ -213,3 +213,21 @@ def test_stable_argsort_matches_numpy() -> None:
     for n, bound in ((0, 1), (1, 1), (50, 3), (100_000, 20_000)):
         v = rng.integers(0, bound, n)
         assert np.array_equal(silhouette._stable_argsort(v, bound), np.argsort(v, kind="stable"))
+
+
+@pytest.mark.parametrize("probes", [40, 300])
+def test_exhaustive_cover_test_matches_a_test_of_every_face(probes: int) -> None:
+    """Both ways (a scan per probe, an R-tree over the faces' boxes) find exactly the probes
+    inside some projected face, edges included."""
+    mesh = samples.make("humanoid", segments=8).mesh
+    pts = (np.asarray(mesh.vertices) @ Rotation.from_euler("xy", [0.3, 0.7]).as_matrix().T)[:, :2]
+    faces = np.asarray(mesh.faces, np.int64)
+    rng = np.random.default_rng(probes)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    q = np.vstack([lo + rng.random((probes - 10, 2)) * (hi - lo), pts[faces[:10, 0]]])
+    tri = pts[faces]
+    want = np.array([silhouette._in_triangle(np.broadcast_to(p, (len(tri), 2)), tri).any()
+                     for p in q])
+    got = silhouette._covered_exhaustive(q, pts, faces)
+    assert want.any() and not want.all()
+    assert np.array_equal(got, want)
