@@ -27,10 +27,11 @@ MAX_QUOTE_CHARS = 200
 DATA_URI = "data:"
 
 
-def pack(json_chunk: bytes, bin_chunk: bytes) -> bytes:
+def pack(json_chunk: bytes, bin_chunk: bytes | bytearray) -> bytes:
     """A GLB of a JSON chunk (space padded) and a BIN chunk (zero padded)."""
     text = json_chunk + b" " * (-len(json_chunk) % ALIGN)
-    blob = bin_chunk + b"\0" * (-len(bin_chunk) % ALIGN)
+    pad = -len(bin_chunk) % ALIGN
+    blob = bin_chunk + b"\0" * pad if pad else bin_chunk  # no copy of an aligned chunk
     total = HEADER_BYTES + CHUNK_HEADER_BYTES + len(text) + CHUNK_HEADER_BYTES + len(blob)
     return b"".join([
         struct.pack("<III", GLB_MAGIC, GLB_VERSION, total),

@@ -169,7 +169,8 @@ class _Document:
         asset=g.Asset(version="2.0", generator=GENERATOR), scene=0, scenes=[g.Scene(nodes=[])]))
     blob: bytearray = field(default_factory=bytearray)
 
-    def view(self, data: bytes, *, target: int | None = None, stride: int | None = None) -> int:
+    def view(self, data: bytes | memoryview, *, target: int | None = None,
+             stride: int | None = None) -> int:
         """Append ``data`` as a 4-byte aligned buffer view; return its index."""
         self.blob.extend(b"\0" * (-len(self.blob) % ALIGN))
         self.gltf.bufferViews.append(g.BufferView(
@@ -185,8 +186,8 @@ class _Document:
         component = {np.dtype(np.float32): g.FLOAT, np.dtype(np.uint8): g.UNSIGNED_BYTE,
                      np.dtype(np.uint16): g.UNSIGNED_SHORT, np.dtype(np.uint32): g.UNSIGNED_INT}
         stride = array.itemsize * (array.shape[1] if array.ndim > 1 else 1)
-        view = self.view(array.tobytes(), target=target,
-                         stride=stride if vertex_attribute else None)
+        data = array.data.cast("B") if array.size else b""  # the array's bytes, not a copy
+        view = self.view(data, target=target, stride=stride if vertex_attribute else None)
         acc = g.Accessor(bufferView=view, byteOffset=0, componentType=component[array.dtype],
                          count=int(array.shape[0]), type=kind)
         if bounds:
@@ -211,7 +212,7 @@ class _Document:
         self.blob.extend(b"\0" * (-len(self.blob) % ALIGN))
         self.gltf.buffers = [g.Buffer(byteLength=len(self.blob))]
         text = self.gltf.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
-        return glb.pack(text, bytes(self.blob))
+        return glb.pack(text, self.blob)
 
 
 # ---------------------------------------------------------------- skeleton and mesh
