@@ -201,11 +201,18 @@ def is_watertight(n: int, faces: I64) -> bool:
 
 def triangle_areas(tri: F64) -> F64:
     """Areas (m,) of triangles (m, 3, 3)."""
-    a, b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    out: F64 = 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    a = [tri[:, 1, k] - tri[:, 0, k] for k in range(3)]  # edge vectors, one coordinate at a time
+    b = [tri[:, 2, k] - tri[:, 0, k] for k in range(3)]
+    cx = a[1] * b[2] - a[2] * b[1]
+    cy = a[2] * b[0] - a[0] * b[2]
+    cz = a[0] * b[1] - a[1] * b[0]
+    cx *= cx
+    cy *= cy
+    cz *= cz
+    cx += cy
+    cx += cz
+    out: F64 = np.sqrt(cx, out=cx)
+    out *= 0.5
     return out
 
 
