@@ -24,7 +24,14 @@ from autoragdoll.pipeline import (
 from autoragdoll.pipeline.export import documents, gltf, mjcf, ragdoll_json
 from autoragdoll.pipeline.geometry import RigSurface
 from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.results import Mesh, PipelineResult
+from autoragdoll.pipeline.results import (
+    ChordalAxis,
+    Mesh,
+    PipelineResult,
+    Projection,
+    Silhouette,
+    Triangulation,
+)
 from autoragdoll.pipeline.timing import ProgressHook, StageTimer
 
 # Stage names, in run order, and the row of the 2014 report's Table 1 each maps onto.
@@ -81,37 +88,13 @@ def run_pipeline(
         )
     with timer.stage("projection"):
         proj = projection.run(mesh, options=opts)
-    with timer.stage("silhouette"):
-        sil = silhouette.run(mesh, proj, options=opts)
-    with timer.stage("triangulation"):
-        tri = triangulation.run(sil, options=opts)
-    with timer.stage("chordal_axis"):
-        axis = chordal_axis.run(
-            tri, sil, up_alignment=float(abs(mesh.up @ proj.basis[1])), options=opts
-        )
-        front = None if axis.diagnostics["humanoid"] else projection.front_view(
-            mesh, proj, options=opts)
+    sil, tri, axis, (front, side) = _look(mesh, proj, opts, timer, second_looks=True)
     if front is not None:  # a standing figure not seen as a biped: look from its front too
-        with timer.stage("silhouette"):
-            sil2 = silhouette.run(mesh, front, options=opts)
-        with timer.stage("triangulation"):
-            tri2 = triangulation.run(sil2, options=opts)
-        with timer.stage("chordal_axis"):
-            axis2 = chordal_axis.run(
-                tri2, sil2, up_alignment=float(abs(mesh.up @ front.basis[1])), options=opts
-            )
+        sil2, tri2, axis2, _ = _look(mesh, front, opts, timer)
         if axis2.diagnostics["humanoid"]:
-            proj, sil, tri, axis = front, sil2, tri2, axis2
-    side = None if axis.diagnostics["humanoid"] else projection.side_view(mesh, proj, options=opts)
+            proj, sil, tri, axis, side = front, sil2, tri2, axis2, None
     if side is not None:  # a long body seen nearly from its side: look from exactly its side
-        with timer.stage("silhouette"):
-            sil = silhouette.run(mesh, side, options=opts)
-        with timer.stage("triangulation"):
-            tri = triangulation.run(sil, options=opts)
-        with timer.stage("chordal_axis"):
-            axis = chordal_axis.run(
-                tri, sil, up_alignment=float(abs(mesh.up @ side.basis[1])), options=opts
-            )
+        sil, tri, axis, _ = _look(mesh, side, opts, timer)
         proj = side
     if opts.lifting == "raycast":
         with timer.stage("refinement"):
@@ -172,6 +155,28 @@ def run_pipeline(
         artifacts=artifacts, timings=timings, diagnostics=diagnostics,
         physics_preview=motion,
     )
+
+
+def _look(mesh: Mesh, view: Projection, opts: PipelineOptions, timer: StageTimer, *,
+          second_looks: bool = False
+          ) -> tuple[Silhouette, Triangulation, ChordalAxis,
+                     tuple[Projection | None, Projection | None]]:
+    """Outline, triangulation and chordal axis along ``view``; with ``second_looks``, and
+    when the axis is not a biped's, the front and side views worth a second look (or None),
+    timed with the axis."""
+    with timer.stage("silhouette"):
+        sil = silhouette.run(mesh, view, options=opts)
+    with timer.stage("triangulation"):
+        tri = triangulation.run(sil, options=opts)
+    with timer.stage("chordal_axis"):
+        axis = chordal_axis.run(
+            tri, sil, up_alignment=float(abs(mesh.up @ view.basis[1])), options=opts
+        )
+        again: tuple[Projection | None, Projection | None] = (None, None)
+        if second_looks and not axis.diagnostics["humanoid"]:
+            again = (projection.front_view(mesh, view, options=opts),
+                     projection.side_view(mesh, view, options=opts))
+    return sil, tri, axis, again
 
 
 def _diagnostics(mesh: Any, proj: Any, tri: Any, axis: Any, curve: Any, skel: Any,

@@ -14,6 +14,7 @@ standing figure not seen as a biped, from its thinnest horizontal direction: its
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -86,10 +87,27 @@ def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
     )
 
 
-def front_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> Projection | None:
-    """The view along a standing figure's thinnest horizontal direction (a biped's front
-    view: its legs stand apart), or None when the figure does not stand taller than
-    FRONT_UPRIGHT x its length, is not seen from the side, or is already seen this way."""
+@dataclass(frozen=True, slots=True)
+class _Footprint:
+    """Surface samples of the rigged part and their horizontal principal directions.
+
+    pts, flat : (s, 3) float64 samples, and the same flattened onto the ground and centred
+    up, thin, long : (3,) float64 unit up; the thinnest and the longest horizontal direction
+    centres, weights : (m, 3) face centres and (m,) areas of the rigged faces
+    """
+
+    pts: F64
+    flat: F64
+    up: F64
+    thin: F64
+    long: F64
+    centres: F64
+    weights: F64
+
+
+def _footprint(mesh: Mesh, current: Projection, options: PipelineOptions) -> _Footprint | None:
+    """The samples behind a second look; None when ``current`` is not a view from the side
+    (within UPRIGHT_COS of horizontal) or the samples have no two horizontal directions."""
     verts, faces = rigged_faces(mesh)
     up = _unit(np.asarray(mesh.up, np.float64))
     if abs(float(current.basis[2] @ up)) > 1.0 - UPRIGHT_COS or len(faces) == 0:
@@ -103,20 +121,35 @@ def front_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> 
     horizontal = [vecs[:, k] for k in range(3) if abs(float(vecs[:, k] @ up)) < 0.5]
     if len(horizontal) < 2:
         return None
-    thin, long = horizontal[0], horizontal[-1]
-    height = float(np.ptp(pts @ up))
-    if height < FRONT_UPRIGHT * float(np.ptp(flat @ long)):
-        return None
-    if abs(float(thin @ current.basis[2])) > FRONT_SAME_COS:
-        return None
-    basis = _basis(_orient(_unit(thin), up, pts), up, pts)
+    return _Footprint(pts, flat, up, horizontal[0], horizontal[-1], centres, weights)
+
+
+def _seen_along(mesh: Mesh, current: Projection, d: F64, fp: _Footprint, area: float,
+                extra: int) -> Projection:
+    """``mesh`` projected along ``d`` (a second look after ``current``)."""
+    basis = _basis(_orient(d, fp.up, fp.pts), fp.up, fp.pts)
     v = np.asarray(mesh.vertices, np.float64)
     return Projection(
         basis=frozen_array(basis, np.float64),
         points=frozen_array(v @ basis[:2].T, np.float64),
         depth=frozen_array(v @ basis[2], np.float64),
-        area=current.area, pca_area=current.pca_area, candidates_tried=current.candidates_tried + 1,
+        area=area, pca_area=current.pca_area, candidates_tried=current.candidates_tried + extra,
     )
+
+
+def front_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> Projection | None:
+    """The view along a standing figure's thinnest horizontal direction (a biped's front
+    view: its legs stand apart), or None when the figure does not stand taller than
+    FRONT_UPRIGHT x its length, is not seen from the side, or is already seen this way."""
+    fp = _footprint(mesh, current, options)
+    if fp is None:
+        return None
+    height = float(np.ptp(fp.pts @ fp.up))
+    if height < FRONT_UPRIGHT * float(np.ptp(fp.flat @ fp.long)):
+        return None
+    if abs(float(fp.thin @ current.basis[2])) > FRONT_SAME_COS:
+        return None
+    return _seen_along(mesh, current, _unit(fp.thin), fp, current.area, 1)
 
 
 def side_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> Projection | None:
@@ -125,42 +158,23 @@ def side_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> P
     SNAP_TOLERANCE of the area; else None. Near-tied areas leave the search up to 20 degrees
     off a four-legged animal's side, and where it lands decides whether the near and far
     legs overlap (and the lifting splits them) or half part (and the axis loses feet)."""
-    verts, faces = rigged_faces(mesh)
-    up = _unit(np.asarray(mesh.up, np.float64))
+    fp = _footprint(mesh, current, options)
+    if fp is None:
+        return None
+    if float(np.ptp(fp.flat @ fp.long)) < SIDE_LONG * float(np.ptp(fp.pts @ fp.up)):
+        return None
+    if _feet(fp.flat @ np.stack([fp.long, fp.thin]).T, fp.pts @ fp.up) < 2:  # a cup, a teapot
+        return None
     d = np.asarray(current.basis[2], np.float64)
-    if abs(float(d @ up)) > 1.0 - UPRIGHT_COS or len(faces) == 0:
-        return None
-    tri = verts[faces]
-    centres, weights = _centres(tri)
-    pts = _surface_samples(tri, weights, _diameter(centres), np.random.default_rng(options.seed))
-    flat = pts - np.outer(pts @ up, up)
-    flat = flat - flat.mean(axis=0)
-    _, vecs = np.linalg.eigh(flat.T @ flat)
-    horizontal = [vecs[:, k] for k in range(3) if abs(float(vecs[:, k] @ up)) < 0.5]
-    if len(horizontal) < 2:
-        return None
-    thin, long = horizontal[0], horizontal[-1]
-    if float(np.ptp(flat @ long)) < SIDE_LONG * float(np.ptp(pts @ up)):
-        return None
-    if _feet(flat @ np.stack([long, thin]).T, pts @ up) < 2:  # a cup on its base, a teapot
-        return None
-    c = float(thin @ d)
+    c = float(fp.thin @ d)
     if abs(c) < np.cos(SIDE_SNAP_ANGLE) or abs(c) > FRONT_SAME_COS:
         return None
-    target = _unit(thin - float(thin @ up) * up) * np.sign(c)
-    grid = _Raster(pts, GRID_CELLS, _mesh_frame(_pca(centres, weights)[1], up, pts))
+    target = _unit(fp.thin - float(fp.thin @ fp.up) * fp.up) * np.sign(c)
+    grid = _Raster(fp.pts, GRID_CELLS, _mesh_frame(_pca(fp.centres, fp.weights)[1], fp.up, fp.pts))
     now, snapped = (float(a) for a in grid.areas(np.stack([d, target])))
     if snapped < (1.0 - SNAP_TOLERANCE) * now:
         return None
-    basis = _basis(_orient(target, up, pts), up, pts)
-    v = np.asarray(mesh.vertices, np.float64)
-    return Projection(
-        basis=frozen_array(basis, np.float64),
-        points=frozen_array(v @ basis[:2].T, np.float64),
-        depth=frozen_array(v @ basis[2], np.float64),
-        area=current.area * snapped / max(now, TINY_AREA), pca_area=current.pca_area,
-        candidates_tried=current.candidates_tried + 2,
-    )
+    return _seen_along(mesh, current, target, fp, current.area * snapped / max(now, TINY_AREA), 2)
 
 
 def _feet(ground_xy: F64, heights: F64) -> int:

@@ -30,9 +30,10 @@ from autoragdoll.worker.runner import ClaimMonitor
 from autoragdoll.worker.sandbox import Progress
 
 SMALL_MESH = sample_bytes("humanoid", segments=8)
-# A small job's pipeline process peaks near 0.75 GB of address space, the slow mesh's
-# well over 1.5 GB; its CPU time is about 0.5 s against many seconds.
-MEMORY_LIMIT_MB = 1200
+# A small job's pipeline process peaks near 0.75 GB of address space; the slow mesh's peaked
+# well over 1.5 GB until its skinning moved to the iterative solve, and now passes 1.1 GB but
+# not always 1.2 GB. Its CPU time is about 0.5 s against many seconds.
+MEMORY_LIMIT_MB = 950
 CPU_LIMIT_S = 1.2
 FREED_WITHIN_S = 2.0
 
