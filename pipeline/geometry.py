@@ -381,21 +381,21 @@ class RigSurface:
         if self.empty or len(pts) == 0:
             return out
         lo, hi = self.mesh.bounds
-        todo = np.flatnonzero(((pts >= lo) & (pts <= hi)).all(axis=1))
+        pending = np.flatnonzero(((pts >= lo) & (pts <= hi)).all(axis=1))
         votes = np.zeros(len(pts), np.int64)
         for d in CONTAINS_DIRECTIONS:
-            if len(todo) == 0:
+            if len(pending) == 0:
                 break
-            n = len(todo)
+            n = len(pending)
             dirs = np.broadcast_to(d, (n, 3))
-            ray, _ = self.all_hits(np.vstack([pts[todo], pts[todo]]), np.vstack([dirs, -dirs]))
+            ray, _ = self.all_hits(np.vstack([pts[pending], pts[pending]]), np.vstack([dirs, -dirs]))
             hits = np.bincount(ray, minlength=2 * n).reshape(2, n)
             odd = hits % 2 == 1
             settled = (odd[0] == odd[1]) | (hits == 0).any(axis=0)
-            out[todo[settled]] = odd[0][settled] & (hits[:, settled] > 0).all(axis=0)
-            votes[todo] += np.where(odd[0], 1, -1)
-            todo = todo[~settled]
-        out[todo] = votes[todo] > 0
+            out[pending[settled]] = odd[0][settled] & (hits[:, settled] > 0).all(axis=0)
+            votes[pending] += np.where(odd[0], 1, -1)
+            pending = pending[~settled]
+        out[pending] = votes[pending] > 0
         return out
 
 
