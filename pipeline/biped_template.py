@@ -26,6 +26,10 @@ from autoragdoll.pipeline.results import F64, ChordalAxis, CurveSkeleton, Mesh
 BEND_WINDOW = (0.3, 0.7)
 BEND_MIN_DEG = 25.0  # a turn below this is a straight limb (depth noise bends a little)
 BEND_SPAN = 0.12  # the turn at a point is measured over this share of the limb on each side
+# ...and the limb turns there as a whole: the chords from the limb's start to the point and on
+# to its end meet at no less than this share of BEND_MIN_DEG (a kink in a straight limb's
+# axis, at a sleeve or a seam between parts, turns locally but not as a whole)
+BEND_CHORD_SHARE = 0.5
 KNEE_SHARE = 0.5  # thigh / (thigh + shank), 0.245 / 0.491 H (ANATOMY.md)
 ELBOW_SHARE = 0.56  # upper arm / (upper arm + forearm), 0.186 / 0.332 H
 WRIST_SHARE = 0.755  # (upper arm + forearm) / whole arm with hand, 0.332 / 0.44 H
@@ -168,8 +172,8 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     across = unit(np.cross(up, lateral))  # forward up to sign
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     crotch = _crotch_height(mesh, legs, float(spine.points[0] @ up), up)
-    if crotch is not None:
-        legs = [_raised_hip(lg, crotch, up) for lg in legs]
+    tops = _leg_piece_tops(mesh, legs, float(spine.at(SPINE_SHARES[1] * spine.arc[-1]) @ up), up)
+    legs = [_raised_hip(lg, crotch, top, up) for lg, top in zip(legs, tops, strict=True)]
     placed = [_place_leg(lg, verts, heights, up, across, ground, height, leg_r) for lg in legs]
     forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
     left = unit(np.cross(up, forward))
@@ -296,6 +300,35 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, up: F64) -
     return float(hits.max()) if len(hits) else None
 
 
+def _leg_piece_tops(mesh: Mesh, legs: list[LimbPath], below: float, up: F64
+                    ) -> list[F64 | None]:
+    """Per leg, the top of the mesh piece (connected body) its foot belongs to, when that
+    piece is the leg itself: it holds no other foot and rises above the axis's leg root, as a
+    leg modelled apart and hidden under a skirt or a coat does, but stays below ``below``
+    (the chest joint's height; higher, the piece is the body). The top is the centre of the
+    piece's vertices within LEG_PROBE[0] of the piece's length of its highest point, at that
+    point's height; else None."""
+    verts = np.asarray(mesh.vertices, np.float64)
+    label = np.asarray(mesh.component, np.int64)
+    rigged = np.flatnonzero(np.asarray(mesh.rig_mask, bool))
+    if len(rigged) == 0:
+        return [None] * len(legs)
+    heights = verts @ up
+    feet = [int(rigged[np.argmin(row_norms(verts[rigged] - lg.points[-1]))]) for lg in legs]
+    out: list[F64 | None] = []
+    for k, lg in enumerate(legs):
+        mine = label == label[feet[k]]
+        top, low = float(heights[mine].max()), float(heights[mine].min())
+        alone = all(label[f] != label[feet[k]] for j, f in enumerate(feet) if j != k)
+        root = float(lg.after_root().points[0] @ up)
+        if not (alone and root < top < below):
+            out.append(None)
+            continue
+        cap = verts[mine & (heights >= top - LEG_PROBE[0] * (top - low))].mean(axis=0)
+        out.append(cap + (top - float(cap @ up)) * up)
+    return out
+
+
 def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> F64:
     """Heights where the vertical line through ``through`` crosses the faces."""
     if len(faces) == 0:
@@ -324,22 +357,29 @@ def _thigh_radius(limb: LimbPath) -> float:
     return float(np.median(limb.radius[sel] if sel.any() else limb.radius))
 
 
-def _raised_hip(leg: LimbPath, crotch: float, up: F64) -> LimbPath:
-    """The hip joint sits inside the pelvis, HIP_ABOVE_CROTCH thigh radii above the crotch,
-    where the axis (whose legs part at the crotch) may have no node: a leg root lower than
-    that is prolonged up the thigh's line (at most HIP_RISE_MAX thigh radii). ``leg`` runs
-    pelvis -> foot."""
+def _raised_hip(leg: LimbPath, crotch: float | None, piece_top: F64 | None, up: F64
+                ) -> LimbPath:
+    """The hip joint sits inside the pelvis, where the axis (whose legs part at the crotch, or
+    at a skirt's hem) may have no node: HIP_ABOVE_CROTCH thigh radii below the top of a leg
+    modelled as a piece of its own, else as far above the crotch, up the thigh's line (at
+    most HIP_RISE_MAX thigh radii above the axis's leg root). A leg root already higher
+    stays. ``leg`` runs pelvis -> foot."""
     limb = leg.after_root()
     r_top = _thigh_radius(limb)
-    rise = crotch + HIP_ABOVE_CROTCH * r_top - float(limb.points[0] @ up)
+    root_h = float(limb.points[0] @ up)
     length = float(limb.arc[-1])
     p0, p1 = limb.at(LEG_PROBE[0] * length), limb.at(LEG_PROBE[1] * length)
-    d = unit(p0 - p1)  # up the thigh
-    climb = float(d @ up)
-    if rise <= 0.0 or climb <= 0.3 or length <= 0.0:
-        return leg
-    rise = min(rise, HIP_RISE_MAX * r_top)
-    top = p0 + (float(limb.points[0] @ up) + rise - float(p0 @ up)) / climb * d
+    if piece_top is not None and float(piece_top @ up) - HIP_ABOVE_CROTCH * r_top > root_h:
+        top = piece_top - HIP_ABOVE_CROTCH * r_top * up
+    else:
+        d = unit(p0 - p1)  # up the thigh
+        climb = float(d @ up)
+        if crotch is None or climb <= 0.3 or length <= 0.0:
+            return leg
+        rise = min(crotch + HIP_ABOVE_CROTCH * r_top - root_h, HIP_RISE_MAX * r_top)
+        if rise <= 0.0:
+            return leg
+        top = p0 + (root_h + rise - float(p0 @ up)) / climb * d
     rest = limb.arc > LEG_PROBE[0] * length
     joined = LimbPath(np.vstack([top, p0, limb.points[rest]]),
                       np.concatenate([limb.radius[:1], limb.radius[:1], limb.radius[rest]]),
@@ -396,9 +436,9 @@ def _arc_at(path: LimbPath, p: F64) -> float:
 
 def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
     """The middle joint between arc lengths s0 and s1: the sharpest bend in BEND_WINDOW when
-    it turns more than BEND_MIN_DEG, else the point at ``share`` of the way. The turn is
-    measured on the path with single-point spikes removed (a three-point median), so one
-    stray axis point is no bend."""
+    it turns more than BEND_MIN_DEG and the limb turns there as a whole (BEND_CHORD_SHARE),
+    else the point at ``share`` of the way. The turn is measured on the path with
+    single-point spikes removed (a three-point median), so one stray axis point is no bend."""
     arc = path.arc
     span = s1 - s0
     if span <= 0:
@@ -410,19 +450,23 @@ def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
 
     win = np.flatnonzero((arc >= s0 + BEND_WINDOW[0] * span) & (arc <= s0 + BEND_WINDOW[1] * span))
     best, best_turn = None, np.deg2rad(BEND_MIN_DEG)
+    start, end, whole = at(s0), at(s1), np.deg2rad(BEND_CHORD_SHARE * BEND_MIN_DEG)
     for i in win:
-        a = at(arc[i] - BEND_SPAN * span)
-        b = at(arc[i] + BEND_SPAN * span)
-        u, v = smooth[i] - a, b - smooth[i]
-        nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
-        if nu < 1e-12 or nv < 1e-12:
-            continue
-        turn = float(np.arccos(np.clip(u @ v / (nu * nv), -1.0, 1.0)))
-        if turn > best_turn:
+        turn = _turn(at(arc[i] - BEND_SPAN * span), smooth[i], at(arc[i] + BEND_SPAN * span))
+        if turn > best_turn and _turn(start, smooth[i], end) > whole:
             best, best_turn = i, turn
     if best is not None:
         return np.asarray(smooth[best], np.float64)
     return path.at(s0 + share * span)
+
+
+def _turn(a: F64, b: F64, c: F64) -> float:
+    """Angle (radians) between a -> b and b -> c; 0 when either is degenerate."""
+    u, v = b - a, c - b
+    nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+    if nu < 1e-12 or nv < 1e-12:
+        return 0.0
+    return float(np.arccos(np.clip(u @ v / (nu * nv), -1.0, 1.0)))
 
 
 def despiked(path: LimbPath) -> LimbPath:

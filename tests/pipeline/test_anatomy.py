@@ -118,6 +118,74 @@ def test_one_stray_axis_point_is_no_bend() -> None:
                        float(np.linalg.norm(np.diff(bent, axis=0), axis=1).sum()), 0.5)
     assert np.allclose(bent_knee, bent[10], atol=1e-9)
 
+def test_a_kink_in_a_straight_limbs_axis_is_no_bend() -> None:
+    """A straight arm whose axis zigzags near its root (a sleeve's cuff, a seam between parts)
+    turns sharply there but not as a whole: its middle joint goes at the share. A limb that
+    does bend keeps its joint at the bend."""
+    from autoragdoll.pipeline.biped_template import LimbPath, middle
+
+    pts = np.stack([np.linspace(0.0, 1.0, 21), np.zeros(21), np.zeros(21)], axis=1)
+    pts[7:9, 1] = 0.03  # two points at 0.35-0.4 of the arm kicked up (a median keeps them)
+    path = LimbPath(pts, np.full(21, 0.05), [0], [0, 1], [0, 20])
+    length = float(path.arc[-1])
+    assert np.allclose(middle(path, 0.0, length, 0.56), path.at(0.56 * length))
+    bent = np.stack([np.linspace(0.0, 1.0, 21), np.zeros(21), np.zeros(21)], axis=1)
+    bent[10:, 1] = -0.8 * (bent[10:, 0] - bent[10, 0])  # a real elbow bend, 39 degrees
+    elbow = middle(LimbPath(bent, np.full(21, 0.05), [0], [0, 1], [0, 20]), 0.0,
+                   float(np.linalg.norm(np.diff(bent, axis=0), axis=1).sum()), 0.56)
+    assert np.allclose(elbow, bent[10], atol=1e-9)
+
+
+def _skirted() -> samples.Sample:
+    """The T-posed sample in a hollow dress (waist 1.04 m, hem 0.62 m), with each leg a mesh
+    piece of its own whose top (0.975 m) hides under the dress, as game models are built."""
+    import manifold3d
+    import trimesh
+
+    def frustum(y0: float, r0: float, y1: float, r1: float) -> manifold3d.Manifold:
+        t = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+        pts = [(r * np.cos(a), y, 0.7 * r * np.sin(a)) for y, r in ((y0, r0), (y1, r1)) for a in t]
+        return samples._blob(pts, 0.004, 24)
+
+    base = samples.humanoid()
+    j = base.joints
+    upper = [samples._blob([(-0.11, 1.12, 0.0), (0.11, 1.12, 0.0), (-0.14, 1.38, 0.0),
+                            (0.14, 1.38, 0.0)], 0.11, 24),
+             samples._capsule(j["chest"], j["neck"], 0.055, 24),
+             manifold3d.Manifold.sphere(0.11, 24).translate((0.0, 1.64, 0.0)),
+             frustum(1.04, 0.16, 0.62, 0.30) - frustum(1.0, 0.14, 0.55, 0.30)]
+    pieces = []
+    for s in ("_l", "_r"):
+        upper += [samples._capsule(j["shoulder" + s], j["elbow" + s], 0.05, 24),
+                  samples._capsule(j["elbow" + s], j["wrist" + s], 0.042, 24),
+                  samples._capsule(j["wrist" + s], j["hand" + s], 0.035, 24)]
+        pieces.append(samples._to_trimesh([
+            samples._capsule(j["hip" + s], j["knee" + s], 0.075, 24),
+            samples._capsule(j["knee" + s], j["ankle" + s], 0.058, 24),
+            samples._capsule(j["ankle" + s], j["toe" + s], 0.045, 24)], 24))
+    mesh = trimesh.util.concatenate([samples._to_trimesh(upper, 24), *pieces])
+    return samples.Sample(mesh, j, base.parents, "humanoid")
+
+
+def test_legs_modelled_apart_under_a_skirt_get_their_hips_at_the_legs_tops() -> None:
+    """The axis's legs part at the hem (0.62 m), far below the hips; each leg being a piece
+    of its own, its hip joint goes just under the piece's top, at the true hip (0.90 m),
+    and the knee follows. Every joint stays inside the mesh."""
+    from autoragdoll.pipeline.orchestrator import MeshSource
+
+    s = _skirted()
+    res = run_pipeline(MeshSource(s.mesh.export(file_type="glb"), "glb"),
+                       PipelineOptions(physics_preview=False))
+    skel = res.skeleton
+    assert skel.classification == "biped"
+    for side, sfx in (("left", "_l"), ("right", "_r")):
+        for bone, joint, tol in (("UpperLeg", "hip", 0.06), ("LowerLeg", "knee", 0.08)):
+            got = skel.positions[skel.names.index(skel.humanoid[side + bone])]
+            err = float(np.linalg.norm(got - np.array(s.joints[joint + sfx])))
+            assert err < tol, (side + bone, err)
+    assert skel.diagnostics["joints_inside"] == 1.0
+
+
 def test_forward_and_the_characters_own_left() -> None:
     """The sample faces +Z (toes ahead) with its *_l limbs at +x: left is up x forward."""
     res = _run("humanoid")
