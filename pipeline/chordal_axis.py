@@ -38,6 +38,10 @@ TEDDY_SLACK = 1.0  # circle test: points within SLACK x half the edge length
 # is wide (2 x the inscribed radius) where it joins: outline noise, the corners of square
 # parts and seams between rigid parts are shorter.
 JOIN_WIDTHS = 1.0
+# A biped's sideways leaf chain is a limb only if, from some share of the way out
+# (ACROSS_SHARES), the rest of it is longer than this many times the body's reach beside it.
+INNER_REACH = 1.0
+ACROSS_SHARES = (0.5, 0.6, 0.7, 0.8, 0.9)
 SMOOTH_ITERATIONS = 4
 
 
@@ -58,7 +62,8 @@ def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
     _prune_short(graph, options.prune_min_edges)
     torso = biped.rebuild(graph, sil, up_alignment=up_alignment, spacing=tri.spacing)
     roles, spine_nodes = (torso.roles, torso.spine_nodes) if torso else ({}, set())
-    narrow = 0 if torso else _prune_narrow_joins(graph, boundary)
+    narrow = (_prune_inner_growths(graph, sil.geometry, _torso_nodes(roles), spine_nodes)
+              if torso else _prune_narrow_joins(graph, boundary))
     bridges = _connect_components(graph)
     if graph.g.number_of_edges() == 0:
         raise DegenerateSkeleton("the chordal axis is empty after pruning", stage=STAGE)
@@ -180,6 +185,63 @@ def _prune_narrow_joins(graph: AxisGraph, boundary: object) -> int:
         g.remove_nodes_from(best[1])
         dropped += 1
     return dropped
+
+
+def _prune_inner_growths(graph: AxisGraph, outline: Any, torso: set[int], spine: set[int]) -> int:
+    """Drop a biped's sideways leaf chains from the spine that do not stand out of the body
+    (:func:`_stands_out`), as along a skirt's hem, whose axis runs out to the hem's corner
+    with the dress above it. Chains running more up and down than sideways (the image is
+    upright: arms held down beside the torso, a tail), chains from elsewhere (fingers from a
+    hand) and chains holding a ``torso`` role or ``spine`` node are kept; return how many
+    were dropped."""
+    keep = torso | spine
+    g, pos = graph.g, graph.pos
+    dropped = 0
+    while True:
+        for ch in chains(g):
+            ends = (g.degree(ch[0]), g.degree(ch[-1]))
+            if sorted(ends)[0] != 1 or max(ends) < 3:
+                continue
+            growth = ch[:-1] if ends[0] == 1 else ch[1:]
+            if keep & set(growth) or (ch[-1] if ends[0] == 1 else ch[0]) not in spine:
+                continue
+            p = np.array([pos[n] for n in (ch if ends[0] != 1 else ch[::-1])])  # junction first
+            run, rise = np.abs(p[-1] - p[0])
+            if rise < run and not _stands_out(outline, p):
+                g.remove_nodes_from(growth)
+                dropped += 1
+                break
+        else:
+            return dropped
+
+
+def _torso_nodes(roles: dict[int, str]) -> set[int]:
+    """Nodes of the torso's own roles (pelvis, chest, neck, head, feet; not the limbs' roots)."""
+    return {n for n, r in roles.items() if r != "limb_root"}
+
+
+def _stands_out(outline: Any, p: F64) -> bool:
+    """Whether polyline ``p`` (k, 2), junction first, runs out of the body as a limb: at some
+    share of the way out (ACROSS_SHARES), the rest of it is longer than INNER_REACH times the
+    body's reach beside it there (the farther distance to the outline perpendicular to the
+    chord; a limb is narrow on both sides, a hem's corner has the dress on one)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    chord = p[-1] - p[0]
+    norm = float(np.linalg.norm(chord))
+    if norm <= 0.0 or arc[-1] <= 0.0:
+        return True
+    normal = np.array([-chord[1], chord[0]]) / norm
+    minx, miny, maxx, maxy = outline.bounds
+    far = 2.0 * float(np.hypot(maxx - minx, maxy - miny))
+    for share in ACROSS_SHARES:
+        at = np.array([np.interp(share * arc[-1], arc, p[:, k]) for k in range(2)])
+        sides = []
+        for sign in (1.0, -1.0):
+            hit = shapely.LineString([at, at + sign * far * normal]).intersection(outline.boundary)
+            sides.append(float(shapely.Point(at).distance(hit)) if not hit.is_empty else np.inf)
+        if (1.0 - share) * float(arc[-1]) > INNER_REACH * max(sides):
+            return True
+    return False
 
 
 def _merge_close_junctions(graph: AxisGraph, boundary: object) -> None:

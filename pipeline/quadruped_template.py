@@ -2,7 +2,8 @@
 
 The four legs are the leaf branches that reach the ground in four separate places. They pair
 up by where they join the body: the pair nearer the head are the front legs. The body runs
-between the two pairs' roots (pelvis at the hind pair, chest at the front pair), the head is
+between the two pairs' roots (pelvis at the hind pair, chest at the front pair; the joints
+raised toward the back, where the spine runs, and the legs' roots with them), the head is
 the highest other leaf (at the front end), the tail the longest one at the hind end. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
 
@@ -16,6 +17,7 @@ Tips, not in the map (written only with the end_joints option): ``head_end``, ``
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
@@ -31,6 +33,7 @@ from autoragdoll.pipeline.biped_template import (
     unit,
 )
 from autoragdoll.pipeline.classification import CONTACT_APART, GROUND_ZONE
+from autoragdoll.pipeline.geometry import row_norms
 from autoragdoll.pipeline.results import F64, CurveSkeleton, Mesh
 
 NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
@@ -40,6 +43,9 @@ TAIL_SHARES = (0.3, 0.5)
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
 FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
 KNEE_SHARE = 0.5
+# The spine runs along the back: body joints at least this share of the body's radius above
+# its middle (its top less a radius), i.e. (1 - DORSAL_SHARE) radii under the back.
+DORSAL_SHARE = 0.5
 UPPER_DEPTH = 0.3  # upper joints this many body radii below the body joint they hang from
 THIGH_SHARE = 0.5  # the leg's place along the body is measured above this share of its height
 LEG_SIDE_SHARE = 0.6  # the leg's lateral line is measured below this share of its hip height
@@ -83,7 +89,7 @@ def build(mesh: Mesh, curve: CurveSkeleton) -> Template | None:
                   curve.nodes[front_end] - curve.nodes[hind_end], up)
     tails = [n for n in heads if n != head and dist[1 - front][n] < dist[front][n]]
     tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
-    return _assemble(g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
+    return _assemble(mesh, g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
                      tail)
 
 
@@ -137,7 +143,7 @@ def _outer_root(g: nx.Graph, curve: CurveSkeleton, roots: dict[int, int],
     return max((roots[f] for f in pair), key=lambda n: (far(n), -n))
 
 
-def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_end: int,
+def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_end: int,
               front_end: int, hind_pair: tuple[int, ...], front_pair: tuple[int, ...],
               head: int, tail: int | None) -> Template:
     """Template joints in parent-first order, and the curve branches each chain claims."""
@@ -145,7 +151,9 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
     forward = unit(horizontal(body.points[-1] - body.points[0], up))
     left = unit(np.cross(up, forward))
     centre = body.at(0.5 * float(body.arc[-1]))
-    pos: dict[str, F64] = {"pelvis": body.points[0], "spine": centre, "chest": body.points[-1]}
+    axis_pos = {"pelvis": body.points[0], "spine": centre, "chest": body.points[-1]}
+    back = _BackLine(mesh, up, float(np.median(body.radius)))
+    pos: dict[str, F64] = {k: back.under(p) for k, p in axis_pos.items()}
     parent: dict[str, str | None] = {"pelvis": None, "spine": "pelvis", "chest": "spine"}
     chains: dict[str, list[str]] = {"body": ["pelvis", "spine", "chest"]}
     paths: list[tuple[str, LimbPath]] = [("body", body)]
@@ -159,7 +167,7 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
         tp = limb_path(g, curve, hind_end, tail)
         tl = float(tp.arc[-1])
         s0 = _root_arc(tp, TAIL_SHARES[0] * tl)
-        pos.update(tail=tp.at(s0), tail_mid=tp.at(s0 + TAIL_SHARES[1] * (tl - s0)),
+        pos.update(tail=back.under(tp.at(s0)), tail_mid=tp.at(s0 + TAIL_SHARES[1] * (tl - s0)),
                    tail_end=tp.points[-1])
         parent.update(tail="pelvis", tail_mid="tail", tail_end="tail_mid")
         chains["tail"] = ["pelvis", "tail", "tail_mid", "tail_end"]
@@ -172,7 +180,7 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
             if f"{leg}_upper" in pos:  # both feet on one side: name the second the other
                 leg = f"{where}_{'right' if side == 'left' else 'left'}"
             lp = limb_path(g, curve, base_node, foot)
-            for k, p in _place_leg(lp, up, ground, pos[base], left).items():
+            for k, p in _place_leg(lp, up, ground, back.middle(axis_pos[base]), left).items():
                 pos[f"{leg}_{k}"] = p
             parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
                            f"{leg}_foot": f"{leg}_lower", f"{leg}_end": f"{leg}_foot"})
@@ -196,6 +204,35 @@ def _assemble(g: nx.Graph, curve: CurveSkeleton, up: F64, ground: float, hind_en
                   "left_axis": left},
         standard=tuple(bones), ends=ENDS, kind="quadruped",
     )
+
+
+@dataclass(frozen=True, slots=True)
+class _BackLine:
+    """The top of the body (the rigged vertices' highest point near a place)."""
+
+    mesh: Mesh
+    up: F64
+    radius: float  # the body's axis radius (half its depth, seen from the side)
+
+    def middle(self, p: F64) -> F64:
+        """``p`` raised, where it lies lower, to the body's middle above it (a radius under
+        the back)."""
+        return self._lifted(p, 1.0)
+
+    def under(self, p: F64) -> F64:
+        """``p`` raised, where it lies lower, to (1 - DORSAL_SHARE) body radii under the
+        back above it (vertices within half a radius horizontally), where the spine runs."""
+        return self._lifted(p, 1.0 - DORSAL_SHARE)
+
+    def _lifted(self, p: F64, radii: float) -> F64:
+        """``p`` raised, where it lies lower, to ``radii`` body radii under the back above it
+        (vertices within half a radius horizontally)."""
+        verts = np.asarray(self.mesh.vertices, np.float64)[np.asarray(self.mesh.rig_mask, bool)]
+        near = row_norms(horizontal(verts - p, self.up)) <= 0.5 * self.radius
+        if not near.any():
+            return p
+        target = float((verts[near] @ self.up).max()) - radii * self.radius
+        return p + max(target - float(p @ self.up), 0.0) * self.up
 
 
 def _root_arc(path: LimbPath, limit: float) -> float:

@@ -170,7 +170,8 @@ def _skirted() -> samples.Sample:
 def test_legs_modelled_apart_under_a_skirt_get_their_hips_at_the_legs_tops() -> None:
     """The axis's legs part at the hem (0.62 m), far below the hips; each leg being a piece
     of its own, its hip joint goes just under the piece's top, at the true hip (0.90 m),
-    and the knee follows. Every joint stays inside the mesh."""
+    and the knee follows. The hem's corners, which the axis runs out to with the dress
+    above, are no limbs: every joint is a humanBone. Every joint stays inside the mesh."""
     from autoragdoll.pipeline.orchestrator import MeshSource
 
     s = _skirted()
@@ -184,6 +185,7 @@ def test_legs_modelled_apart_under_a_skirt_get_their_hips_at_the_legs_tops() -> 
             err = float(np.linalg.norm(got - np.array(s.joints[joint + sfx])))
             assert err < tol, (side + bone, err)
     assert skel.diagnostics["joints_inside"] == 1.0
+    assert set(skel.names) == set(skel.humanoid.values()), skel.names
 
 
 def test_forward_and_the_characters_own_left() -> None:
@@ -268,6 +270,18 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
     doc = json.loads(res.artifacts["skeleton.json"])
     assert doc["quadruped"] == q and doc["classification"] == "quadruped"
     assert "humanoid" not in doc
+
+
+def test_a_quadrupeds_spine_runs_along_its_back() -> None:
+    """The sample's body is a capsule of radius 0.2 m around y = 0.95 m: the pelvis, spine
+    and chest joints sit in its upper half, toward the back, as riggers place a spine (and
+    the legs' roots hang from them), and inside the body."""
+    skel = _run("quadruped").skeleton
+    q = skel.quadruped
+    for role in ("pelvis", "spine", "chest"):
+        y = skel.positions[skel.names.index(q[role])][1]
+        assert 0.95 + 0.05 < y < 0.95 + 0.2, (role, y)
+    assert skel.diagnostics["joints_inside"] == 1.0
 
 
 def test_quadruped_legs_seen_one_behind_the_other_get_their_own_roots() -> None:
