@@ -2,8 +2,9 @@
 
 The four legs are the leaf branches that reach the ground in four separate places. They pair
 up by where they join the body: the pair nearer the head are the front legs. The body runs
-between the two pairs' roots (pelvis at the hind pair, chest at the front pair; the joints
-raised toward the back, where the spine runs, and the legs' roots with them), the head is
+between the two pairs' roots (pelvis at the hind pair, chest at the front pair; these, the
+tail's root and the legs' roots are raised to the body's middle, a body radius under the
+back, from the low junctions where the legs meet the axis), the head is
 the highest other leaf (at the front end), the tail the longest one at the hind end. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
 
@@ -43,9 +44,6 @@ TAIL_SHARES = (0.3, 0.5)
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
 FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
 KNEE_SHARE = 0.5
-# The spine runs along the back: body joints at least this share of the body's radius above
-# its middle (its top less a radius), i.e. (1 - DORSAL_SHARE) radii under the back.
-DORSAL_SHARE = 0.5
 UPPER_DEPTH = 0.3  # upper joints this many body radii below the body joint they hang from
 THIGH_SHARE = 0.5  # the leg's place along the body is measured above this share of its height
 LEG_SIDE_SHARE = 0.6  # the leg's lateral line is measured below this share of its hip height
@@ -153,7 +151,7 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
     centre = body.at(0.5 * float(body.arc[-1]))
     axis_pos = {"pelvis": body.points[0], "spine": centre, "chest": body.points[-1]}
     back = _BackLine(mesh, up, float(np.median(body.radius)))
-    pos: dict[str, F64] = {k: back.under(p) for k, p in axis_pos.items()}
+    pos: dict[str, F64] = {k: back.middle(p) for k, p in axis_pos.items()}
     parent: dict[str, str | None] = {"pelvis": None, "spine": "pelvis", "chest": "spine"}
     chains: dict[str, list[str]] = {"body": ["pelvis", "spine", "chest"]}
     paths: list[tuple[str, LimbPath]] = [("body", body)]
@@ -167,7 +165,7 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
         tp = limb_path(g, curve, hind_end, tail)
         tl = float(tp.arc[-1])
         s0 = _root_arc(tp, TAIL_SHARES[0] * tl)
-        pos.update(tail=back.under(tp.at(s0)), tail_mid=tp.at(s0 + TAIL_SHARES[1] * (tl - s0)),
+        pos.update(tail=back.middle(tp.at(s0)), tail_mid=tp.at(s0 + TAIL_SHARES[1] * (tl - s0)),
                    tail_end=tp.points[-1])
         parent.update(tail="pelvis", tail_mid="tail", tail_end="tail_mid")
         chains["tail"] = ["pelvis", "tail", "tail_mid", "tail_end"]
@@ -180,7 +178,7 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
             if f"{leg}_upper" in pos:  # both feet on one side: name the second the other
                 leg = f"{where}_{'right' if side == 'left' else 'left'}"
             lp = limb_path(g, curve, base_node, foot)
-            for k, p in _place_leg(lp, up, ground, back.middle(axis_pos[base]), left).items():
+            for k, p in _place_leg(lp, up, ground, pos[base], left).items():
                 pos[f"{leg}_{k}"] = p
             parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
                            f"{leg}_foot": f"{leg}_lower", f"{leg}_end": f"{leg}_foot"})
@@ -215,23 +213,13 @@ class _BackLine:
     radius: float  # the body's axis radius (half its depth, seen from the side)
 
     def middle(self, p: F64) -> F64:
-        """``p`` raised, where it lies lower, to the body's middle above it (a radius under
-        the back)."""
-        return self._lifted(p, 1.0)
-
-    def under(self, p: F64) -> F64:
-        """``p`` raised, where it lies lower, to (1 - DORSAL_SHARE) body radii under the
-        back above it (vertices within half a radius horizontally), where the spine runs."""
-        return self._lifted(p, 1.0 - DORSAL_SHARE)
-
-    def _lifted(self, p: F64, radii: float) -> F64:
-        """``p`` raised, where it lies lower, to ``radii`` body radii under the back above it
-        (vertices within half a radius horizontally)."""
+        """``p`` raised, where it lies lower, to the body's middle above it: a body radius
+        under the back (the highest vertex within half a radius horizontally)."""
         verts = np.asarray(self.mesh.vertices, np.float64)[np.asarray(self.mesh.rig_mask, bool)]
         near = row_norms(horizontal(verts - p, self.up)) <= 0.5 * self.radius
         if not near.any():
             return p
-        target = float((verts[near] @ self.up).max()) - radii * self.radius
+        target = float((verts[near] @ self.up).max()) - self.radius
         return p + max(target - float(p @ self.up), 0.0) * self.up
 
 

@@ -272,15 +272,15 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
     assert "humanoid" not in doc
 
 
-def test_a_quadrupeds_spine_runs_along_its_back() -> None:
-    """The sample's body is a capsule of radius 0.2 m around y = 0.95 m: the pelvis, spine
-    and chest joints sit in its upper half, toward the back, as riggers place a spine (and
-    the legs' roots hang from them), and inside the body."""
+def test_a_quadrupeds_spine_runs_through_the_middle_of_its_body() -> None:
+    """The sample's body is a capsule of radius 0.2 m around y = 0.95 m. The axis's ends
+    there are where the legs meet it, low in the body (about 0.88 m); the pelvis, spine and
+    chest joints sit at the body's middle all the same, inside it."""
     skel = _run("quadruped").skeleton
     q = skel.quadruped
     for role in ("pelvis", "spine", "chest"):
         y = skel.positions[skel.names.index(q[role])][1]
-        assert 0.95 + 0.05 < y < 0.95 + 0.2, (role, y)
+        assert abs(y - 0.95) < 0.04, (role, y)
     assert skel.diagnostics["joints_inside"] == 1.0
 
 
