@@ -1,7 +1,8 @@
 """Whole-pipeline cost per mesh size and ray backend, against a bare trimesh load.
 
 Run from the repository root: ``python -m bench.bench_pipeline``. For each size (about 1k,
-10k, 50k, 200k and 500k vertices of the procedural humanoid, written as GLB) and each ray
+10k, 50k, 200k, 500k and 1M vertices of the procedural humanoid, written as GLB; above the
+default ``work_vertices`` the pipeline rigs a clustered proxy) and each ray
 backend it runs ``run_pipeline`` on the file's bytes in a fresh child process pinned to one
 core (one BLAS thread), after one warm-up run on a tiny mesh (imports and first calls are
 not counted), and prints one row: every stage's seconds, the total, the child's
@@ -24,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-SIZES = (1_000, 10_000, 50_000, 200_000, 500_000)
+SIZES = (1_000, 10_000, 50_000, 200_000, 500_000, 1_000_000)
 BACKENDS = ("embree", "fallback")
 VERTICES_PER_SEGMENT2 = 7.4  # the humanoid's vertex count is about this times segments^2
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 UpAxis = Literal["auto", "+x", "-x", "+y", "-y", "+z", "-z"]
 SUPPORTED_FORMATS: tuple[str, ...] = ("obj", "stl", "ply", "off", "glb", "gltf")
@@ -13,6 +13,8 @@ SUPPORTED_FORMATS: tuple[str, ...] = ("obj", "stl", "ply", "off", "glb", "gltf")
 # Bounds that keep every number meaningful (and every product of them finite).
 MAX_MESH_VERTICES = 50_000_000
 MAX_MESH_FACES = 100_000_000
+MAX_WORK_VERTICES = 2_000_000  # the proxy's face corners key into one int64
+MIN_WORK_VERTICES = 1_000
 MIN_DENSITY, MAX_DENSITY = 0.01, 1.0e5  # kg/m^3: thinner than air .. 4x osmium
 MIN_TOTAL_MASS, MAX_TOTAL_MASS = 1.0e-6, 1.0e7  # kg: a milligram .. ten kilotonnes
 MIN_UNIT_SCALE = 1.0e-6  # metres per input unit: a micrometre
@@ -32,12 +34,19 @@ class PipelineOptions(BaseModel):
         "output is in metres, so masses and physics follow the real size.",
     )
     max_vertices: int = Field(
-        500_000, ge=3, le=MAX_MESH_VERTICES,
+        1_000_000, ge=3, le=MAX_MESH_VERTICES,
         description="Refuse meshes with more vertices (the service's own limit is a ceiling).",
     )
     max_faces: int = Field(
-        1_000_000, ge=1, le=MAX_MESH_FACES,
+        2_000_000, ge=1, le=MAX_MESH_FACES,
         description="Refuse meshes with more faces (the service's own limit is a ceiling).",
+    )
+    work_vertices: int = Field(
+        250_000, ge=0, le=MAX_WORK_VERTICES,
+        description="Meshes with more vertices are rigged on a simplified proxy with at most "
+        "this many (vertex clustering within each connected body); every vertex of the "
+        "original, which the GLB keeps, gets its cell's skin weights. 0 rigs every mesh as "
+        "it is; below 1000 is refused.",
     )
     min_component_share: float = Field(
         0.02, ge=0.0, le=1.0,
@@ -97,3 +106,10 @@ class PipelineOptions(BaseModel):
         "(silhouette, triangulation, chordal_axis, skeleton, decomposition, joint_segments, bodies).",
     )
     seed: int = Field(0, ge=0, le=MAX_SEED, description="Seed for every random choice.")
+
+    @field_validator("work_vertices")
+    @classmethod
+    def _work_size(cls, value: int) -> int:
+        if 0 < value < MIN_WORK_VERTICES:
+            raise ValueError(f"work_vertices must be 0 (no proxy) or at least {MIN_WORK_VERTICES}")
+        return value

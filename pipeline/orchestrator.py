@@ -13,6 +13,7 @@ from autoragdoll.pipeline import (
     mesh_io,
     preview,
     projection,
+    proxy,
     ragdoll,
     refinement,
     render,
@@ -37,6 +38,7 @@ from autoragdoll.pipeline.timing import ProgressHook, StageTimer
 # Stage names, in run order, and the row of the 2014 report's Table 1 each maps onto.
 STAGES: dict[str, str] = {
     "mesh_loading": "(not in Table 1)",
+    "proxy": "(not in Table 1)",
     "projection": "3D silhouette detection",
     "silhouette": "3D silhouette detection",
     "triangulation": "Triangulation creation",
@@ -46,11 +48,13 @@ STAGES: dict[str, str] = {
     "skeleton": "Animation skeleton creation",
     "skinning": "(not in Table 1)",
     "ragdoll": "Ragdoll creation",
+    "transfer": "(not in Table 1)",
     "physics_preview": "(not in Table 1)",
     "export": "(not in Table 1)",
     "debug_images": "(not in Table 1)",
 }
 OPTIONAL_STAGES = ("physics_preview", "debug_images")
+PROXY_STAGES = ("proxy", "transfer")  # only for meshes above work_vertices
 
 log = logging.getLogger("autoragdoll.pipeline")
 
@@ -78,14 +82,20 @@ def run_pipeline(
     """
     opts = options or PipelineOptions()
     skipped = sum(1 for name in OPTIONAL_STAGES if not getattr(opts, name))
-    timer = StageTimer(progress, total=len(STAGES) - skipped)
+    timer = StageTimer(progress, total=len(STAGES) - skipped - len(PROXY_STAGES))
     with timer.stage("mesh_loading"):
-        mesh = mesh_io.to_metres(
+        original = mesh_io.to_metres(
             source
             if isinstance(source, Mesh)
             else mesh_io.load_mesh(source.data, file_type=source.file_type, options=opts),
             opts.unit_scale,
         )
+    px = None
+    if proxy.needed(original, opts.work_vertices):
+        timer.expect(timer.total_stages + len(PROXY_STAGES))
+        with timer.stage("proxy"):
+            px = proxy.build(original, opts.work_vertices)
+    mesh = original if px is None else px.mesh  # what every stage up to the ragdoll rigs
     with timer.stage("projection"):
         proj = projection.run(mesh, options=opts)
     sil, tri, axis, (front, side) = _look(mesh, proj, opts, timer, second_looks=True)
@@ -118,30 +128,37 @@ def run_pipeline(
         doll = ragdoll.run(mesh, skel, options=opts)
         if not opts.end_joints:  # chain tips have shaped weights and bodies; drop them now
             skel, skin, doll = end_joints.drop(skel, skin, doll, surface)
+    work_skel, work_skin = skel, skin  # the proxy's, for the pictures
+    if px is not None:
+        with timer.stage("transfer"):
+            skel, skin = proxy.transfer(px, skel, skin)
     motion = None
     if opts.physics_preview and doll.bodies:
         with timer.stage("physics_preview") as report:
-            motion = preview.run(mesh, skel, doll, progress=report)
+            motion = preview.run(original, skel, doll, progress=report)
     with timer.stage("export"):
-        arrays = gltf.mesh_arrays(mesh, skel, skin)  # rigged.glb's and preview.glb's mesh
+        arrays = gltf.mesh_arrays(original, skel, skin)  # rigged.glb's and preview.glb's mesh
         artifacts = {
             "skeleton.json": documents.skeleton_json(skel),
             "ragdoll.json": ragdoll_json.to_json(doll, skel),
             "ragdoll.xml": mjcf.to_mjcf(doll, skel),
-            "rigged.glb": gltf.export_glb(mesh, skel, skin, doll, options=opts, arrays=arrays),
+            "rigged.glb": gltf.export_glb(original, skel, skin, doll, options=opts,
+                                          arrays=arrays),
         }
         if motion is not None:
-            artifacts["preview.glb"] = gltf.export_preview_glb(mesh, skel, skin, motion,
+            artifacts["preview.glb"] = gltf.export_preview_glb(original, skel, skin, motion,
                                                                arrays=arrays)
-    diagnostics = _diagnostics(mesh, proj, tri, axis, curve, skel, doll)
+    diagnostics = _diagnostics(original, proj, tri, axis, curve, skel, doll)
+    if px is not None:
+        diagnostics["proxy"] = proxy.diagnostics(px, original)
     if motion is not None:
         diagnostics["physics_preview"] = motion.diagnostics
     if opts.debug_images:
         with timer.stage("debug_images"):
             artifacts.update(render.debug_pngs(PipelineResult(
                 mesh=mesh, projection=proj, silhouette=sil, triangulation=tri, axis=axis,
-                curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
-                artifacts={}, timings={}, diagnostics=diagnostics)))
+                curve=curve, decomposition=decomp, skeleton=work_skel, skin=work_skin,
+                ragdoll=doll, artifacts={}, timings={}, diagnostics=diagnostics)))
     timings = {"stages": dict(timer.stages), "total": timer.total}
     log.info("pipeline done in %.3f s: %d joints, %d bodies", timer.total, len(skel.names),
              len(doll.bodies), extra={"stage": "pipeline", "duration_s": round(timer.total, 6)})
@@ -150,10 +167,10 @@ def run_pipeline(
     )
     artifacts["diagnostics.json"] = documents.dumps(diagnostics)
     return PipelineResult(
-        mesh=mesh, projection=proj, silhouette=sil, triangulation=tri, axis=axis,
+        mesh=original, projection=proj, silhouette=sil, triangulation=tri, axis=axis,
         curve=curve, decomposition=decomp, skeleton=skel, skin=skin, ragdoll=doll,
         artifacts=artifacts, timings=timings, diagnostics=diagnostics,
-        physics_preview=motion,
+        physics_preview=motion, working_mesh=None if px is None else px.mesh,
     )
 
 

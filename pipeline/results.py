@@ -377,7 +377,12 @@ class PhysicsPreview:
 
 @dataclass(frozen=True, slots=True)
 class PipelineResult:
-    """Everything one run made. ``artifacts`` maps file names to their exact bytes."""
+    """Everything one run made. ``artifacts`` maps file names to their exact bytes.
+
+    ``mesh``, ``skeleton.vertex_joint`` and ``skin`` are the input's vertices; a large input
+    rigged on a proxy has ``working_mesh``, the proxy that the projection through the ragdoll
+    saw (``decomposition`` and the pictures are the proxy's), else None.
+    """
 
     mesh: Mesh
     projection: Projection
@@ -393,3 +398,4 @@ class PipelineResult:
     timings: dict[str, Any]
     diagnostics: dict[str, Any]
     physics_preview: PhysicsPreview | None = None
+    working_mesh: Mesh | None = None

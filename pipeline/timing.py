@@ -31,6 +31,15 @@ class StageTimer:
         self._on_stage = on_stage
         self._total = total
 
+    @property
+    def total_stages(self) -> int:
+        """The stage count the progress hook is told."""
+        return self._total
+
+    def expect(self, total: int) -> None:
+        """Tell the progress hook of ``total`` stages from now on (one more became needed)."""
+        self._total = total
+
     @contextmanager
     def stage(self, name: str) -> Iterator[Callable[[float], None]]:
         """Time the block as stage ``name``; call the progress hook first (it may raise).

@@ -122,10 +122,10 @@ class Settings(BaseSettings):
         False, description="Allow webhooks to private, loopback and link-local addresses.",
     )
     max_vertices: int = Field(
-        500_000, ge=3, description="Server ceiling of a mesh's vertices; options may only lower it.",
+        1_000_000, ge=3, description="Server ceiling of a mesh's vertices; options may only lower it.",
     )
     max_faces: int = Field(
-        1_000_000, ge=1, description="Server ceiling of a mesh's faces; options may only lower it.",
+        2_000_000, ge=1, description="Server ceiling of a mesh's faces; options may only lower it.",
     )
     memory_limit_mb: int | None = Field(
         None, ge=256,
