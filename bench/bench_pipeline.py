@@ -55,14 +55,13 @@ def _child(path: str, backend: str, cpu: bool, preview: bool = True) -> None:
     """Run the pipeline once on ``path`` and print one JSON line of measurements."""
     if backend == "fallback":
         sys.modules["embreex"] = None  # type: ignore[assignment]  # import embreex now fails
-    import resource
-
     import trimesh
 
     from autoragdoll.pipeline import geometry, samples
     from autoragdoll.pipeline.options import PipelineOptions
     from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
     from autoragdoll.pipeline.timing import StageTimer
+    from bench.common import peak_rss_mb
 
     if cpu:
         StageTimer.clock = time.process_time  # type: ignore[method-assign]
@@ -73,7 +72,7 @@ def _child(path: str, backend: str, cpu: bool, preview: bool = True) -> None:
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_pipeline(MeshSource(data, "glb"), opts)
     wall, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_mb = peak_rss_mb()
     load = float("inf")
     clock = time.process_time if cpu else time.perf_counter
     for _ in range(3):
@@ -83,7 +82,7 @@ def _child(path: str, backend: str, cpu: bool, preview: bool = True) -> None:
     print(json.dumps({
         "backend": "embree" if geometry.embree_available() else "fallback",
         "vertices": len(res.mesh.vertices), "stages": res.timings["stages"],
-        "total": res.timings["total"], "wall": wall, "cpu": cpu_s, "peak_mb": peak_kb / 1024.0, "load": load,
+        "total": res.timings["total"], "wall": wall, "cpu": cpu_s, "peak_mb": peak_mb, "load": load,
     }))
 
 
