@@ -319,12 +319,13 @@ def sample_bytes(kind: str = "humanoid", *, segments: int = 12, file_type: str =
 
 
 SLOW_SEGMENTS = 160  # ~194k vertices: seconds of CPU, about a GB of memory
+SLOWER_SEGMENTS = 240  # ~426k vertices: rigged as they are (work_vertices 0), 5+ s of CPU
 
 
 @functools.cache
-def slow_mesh() -> bytes:
+def slow_mesh(segments: int = SLOW_SEGMENTS) -> bytes:
     """A humanoid big enough to pass a small time, CPU or memory limit (OBJ bytes)."""
-    return sample_bytes("humanoid", segments=SLOW_SEGMENTS)
+    return sample_bytes("humanoid", segments=segments)
 
 
 def submit(client: Any, data: bytes, filename: str = "figure.obj",

@@ -15,6 +15,7 @@ import pytest
 from celery.exceptions import TimeLimitExceeded
 from service_stack import (
     FINAL,
+    SLOWER_SEGMENTS,
     pool_pid,
     record,
     sample_bytes,
@@ -57,7 +58,8 @@ def test_time_limit_fails_the_job_once_and_the_worker_keeps_serving(
     hard limit and the worker's main process records the failure (JobTask.on_failure)."""
     stack = make_stack(soft_time_limit_s=SOFT_LIMIT_S, hard_time_limit_s=HARD_LIMIT_S,
                        max_attempts=3)
-    r = submit(stack.http, slow_mesh(), "slow.obj")
+    # rigged as it is, not on a proxy: seconds past the soft limit on any machine
+    r = submit(stack.http, slow_mesh(SLOWER_SEGMENTS), "slow.obj", options={"work_vertices": 0})
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
     if frozen:
