@@ -36,8 +36,10 @@ The output is deterministic: same input, same bytes.
 
 from __future__ import annotations
 
+import copy
+import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -143,15 +145,21 @@ def up_rotation(up: F64) -> F64:
     return np.asarray(Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix())
 
 
-def _quat_of_matrix(m: F64) -> list[float]:
-    """[x, y, z, w], unit, w >= 0."""
-    q = np.asarray(Rotation.from_matrix(m).as_quat(), np.float64)
-    q = q / np.linalg.norm(q)
-    return [float(x) for x in (q if q[3] >= 0.0 else -q)]
+def _quats_of_matrices(ms: F64) -> list[list[float]]:
+    """[x, y, z, w] of each (3, 3) rotation of ``ms``, unit, w >= 0 (one scipy call; each
+    row normalised by its own norm as np.linalg.norm takes it)."""
+    if len(ms) == 0:
+        return []
+    out = []
+    for q in np.asarray(Rotation.from_matrix(np.asarray(ms, np.float64)).as_quat(), np.float64):
+        q = q / math.sqrt(float(q.dot(q)))
+        out.append([float(x) for x in (q if q[3] >= 0.0 else -q)])
+    return out
 
 
-def _matrix_of_quat(q: F64) -> F64:
-    return np.asarray(Rotation.from_quat(np.asarray(q, np.float64)).as_matrix())
+def _matrices_of_quats(qs: F64) -> F64:
+    """(n, 3, 3) rotation matrices of (n, 4) xyzw quaternions (one scipy call)."""
+    return np.asarray(Rotation.from_quat(np.asarray(qs, np.float64).reshape(-1, 4)).as_matrix())
 
 
 def _floats(a: Any) -> list[float]:
@@ -211,8 +219,50 @@ class _Document:
         """The GLB container: header, JSON chunk (space padded), BIN chunk (zero padded)."""
         self.blob.extend(b"\0" * (-len(self.blob) % ALIGN))
         self.gltf.buffers = [g.Buffer(byteLength=len(self.blob))]
-        text = self.gltf.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
-        return glb.pack(text, self.blob)
+        return glb.pack(gltf_json(self.gltf), self.blob)
+
+
+def gltf_json(doc: g.GLTF2) -> bytes:
+    """``doc.gltf_to_json(separators=(",", ":"), indent=None)`` in UTF-8, the same bytes:
+    pygltflib's dict of the document (:func:`_plain`), its empty keys deleted and its JSON
+    encoding, without the deep copies its own ``asdict`` makes of every value."""
+    data = g.delete_empty_keys(_plain(doc))
+    return json.dumps(data, cls=g.JsonEncoder, default=g.json_serial, allow_nan=False,
+                      skipkeys=True, separators=(",", ":"), indent=None).encode("utf-8")
+
+
+_FIELDS: dict[type, tuple[str, ...]] = {}  # each glTF dataclass's field names
+_SCALARS = frozenset({int, float, str, bool, type(None)})  # deepcopy returns these as they are
+
+
+def _plain(obj: Any) -> Any:
+    """pygltflib's ``_asdict_inner`` (dataclasses to dicts, Attributes to their ``__dict__``,
+    lists and dicts rebuilt), copying only leaves that are not immutable scalars."""
+    kind = type(obj)
+    if kind in _SCALARS:
+        return obj
+    if kind is list:
+        return [v if type(v) in _SCALARS else _plain(v) for v in obj]
+    if kind is dict:
+        return {k if type(k) in _SCALARS else _plain(k): v if type(v) in _SCALARS else _plain(v)
+                for k, v in obj.items()}
+    if kind is g.Attributes:
+        return copy.deepcopy(obj.__dict__)
+    names = _FIELDS.get(kind)
+    if names is None and hasattr(kind, "__dataclass_fields__"):
+        names = _FIELDS[kind] = tuple(f.name for f in fields(obj))
+    if names is not None:
+        values = [getattr(obj, name) for name in names]
+        return {name: v if type(v) in _SCALARS else _plain(v)
+                for name, v in zip(names, values, strict=True)}
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        return kind(*[_plain(v) for v in obj])
+    if isinstance(obj, (list, tuple)):
+        return kind(_plain(v) for v in obj)
+    if isinstance(obj, dict):
+        return kind((_plain(k), _plain(v)) for k, v in obj.items())
+    return copy.deepcopy(obj)
+
 
 
 # ---------------------------------------------------------------- skeleton and mesh
@@ -405,45 +455,43 @@ class _Pose:
     rot: F64
     pos: F64
 
-    def local(self, rot: F64, pos: F64) -> tuple[list[float], list[float]]:
-        """(translation, quaternion) of the world pose (rot, pos) relative to this one."""
-        return _floats(self.rot.T @ (pos - self.pos)), _quat_of_matrix(self.rot.T @ rot)
+    def local(self, rot: F64, pos: F64) -> tuple[list[float], F64]:
+        """(translation, rotation matrix) of the world pose (rot, pos) relative to this one."""
+        return _floats(self.rot.T @ (pos - self.pos)), self.rot.T @ rot
+
+
+@dataclass(frozen=True, slots=True)
+class _Link:
+    """A joint's two attachment nodes: names, bodies, poses relative to each body and the
+    joint's description."""
+
+    names: tuple[str, str]
+    bodies: tuple[int, int]
+    translations: tuple[list[float], list[float]]
+    rotations: tuple[F64, F64]
+    description: dict[str, Any]
 
 
 def _add_ragdoll(doc: _Document, doll: Ragdoll, rot: F64, joint_nodes: list[int],
                  positions: F64) -> None:
     """Body, collider and joint-attachment nodes plus the document-level physics arrays."""
-    shapes: list[dict[str, Any]] = []
-    poses: list[_Pose] = []
-    body_nodes: list[int] = []
+    world = rot @ _matrices_of_quats(np.array([b.rotation for b in doll.bodies]))
+    poses = [_Pose(r, rot @ np.asarray(b.position)) for r, b in zip(world, doll.bodies, strict=True)]
+    frames = [_Pose(np.eye(3), positions[b.joint]).local(p.rot, p.pos)
+              for b, p in zip(doll.bodies, poses, strict=True)]
+    colliders = [collider_shape(b) for b in doll.bodies]
+    links = [_joint_link(doll, c, rot, poses) for c in doll.constraints]
+    links += [_loop_link(doll, c, rot, poses) for c in doll.loops]
+    quats = _quats_of_matrices(np.array(
+        [m for _, m in frames] + [turn for _, turn in colliders]
+        + [m for link in links for m in link.rotations]).reshape(-1, 3, 3))
+    n = len(doll.bodies)
+    body_nodes = _add_bodies(doc, doll, joint_nodes, frames, quats[:n], colliders, quats[n:2 * n])
+    for k, link in enumerate(links):
+        _add_link(doc, k, link, quats[2 * n + 2 * k:2 * n + 2 * k + 2], body_nodes)
+    shapes = [shape for shape, _ in colliders]
+    joints = [link.description for link in links]
     filters = _collision_filters(doll)
-    for i, body in enumerate(doll.bodies):
-        pose = _Pose(rot @ _matrix_of_quat(body.rotation), rot @ np.asarray(body.position))
-        joint_pose = _Pose(np.eye(3), positions[body.joint])
-        translation, rotation = joint_pose.local(pose.rot, pose.pos)
-        motion_node = doc.gltf.nodes[joint_nodes[body.joint]]
-        motion = _motion(body, translation, rotation)
-        motion_node.extensions = {"KHR_physics_rigid_bodies": {"motion": motion},
-                                  "OMI_physics_body": {"motion": {"type": "dynamic", **motion}}}
-        motion_node.extras = {"linearDamping": float(body.linear_damping),
-                              "angularDamping": float(body.angular_damping)}
-        node = doc.node(g.Node(name=f"body_{body.name}", translation=translation,
-                               rotation=rotation), joint_nodes[body.joint])
-        shape, turn = collider_shape(body)
-        shapes.append(shape)
-        collider: dict[str, Any] = {"geometry": {"shape": len(shapes) - 1}}
-        omi_collider: dict[str, Any] = {"shape": len(shapes) - 1}
-        if filters:
-            collider["collisionFilter"] = omi_collider["collisionFilter"] = i
-        doc.node(g.Node(name=f"collider_{body.name}", rotation=_quat_of_matrix(turn), extensions={
-            "KHR_physics_rigid_bodies": {"collider": collider},
-            "OMI_physics_body": {"collider": omi_collider}}), node)
-        poses.append(pose)
-        body_nodes.append(node)
-    joints = [_add_joint(doc, doll, c, k, rot, poses, body_nodes)
-              for k, c in enumerate(doll.constraints)]
-    joints += [_add_loop_joint(doc, doll, c, len(joints) + k, rot, poses, body_nodes)
-               for k, c in enumerate(doll.loops)]
     physics: dict[str, Any] = {}
     if joints:
         physics["physicsJoints"] = joints
@@ -453,6 +501,35 @@ def _add_ragdoll(doc: _Document, doll: Ragdoll, rot: F64, joint_nodes: list[int]
                            **({"KHR_physics_rigid_bodies": physics} if physics else {}),
                            **_omi_document(shapes, joints, filters)}
     doc.gltf.extensionsUsed = list(PHYSICS_EXTENSIONS)
+
+
+def _add_bodies(doc: _Document, doll: Ragdoll, joint_nodes: list[int],
+                frames: list[tuple[list[float], F64]], quats: list[list[float]],
+                colliders: list[tuple[dict[str, Any], F64]], turns: list[list[float]]) -> list[int]:
+    """Each body's motion on its joint node and its frame and collider nodes under it (the
+    frame's translation and quaternion relative to the joint, the collider's turn); the
+    frame nodes' indices."""
+    filtered = bool(doll.disabled_collisions)
+    body_nodes: list[int] = []
+    for i, body in enumerate(doll.bodies):
+        translation, rotation = frames[i][0], quats[i]
+        motion_node = doc.gltf.nodes[joint_nodes[body.joint]]
+        motion = _motion(body, translation, rotation)
+        motion_node.extensions = {"KHR_physics_rigid_bodies": {"motion": motion},
+                                  "OMI_physics_body": {"motion": {"type": "dynamic", **motion}}}
+        motion_node.extras = {"linearDamping": float(body.linear_damping),
+                              "angularDamping": float(body.angular_damping)}
+        node = doc.node(g.Node(name=f"body_{body.name}", translation=translation,
+                               rotation=rotation), joint_nodes[body.joint])
+        collider: dict[str, Any] = {"geometry": {"shape": i}}
+        omi_collider: dict[str, Any] = {"shape": i}
+        if filtered:
+            collider["collisionFilter"] = omi_collider["collisionFilter"] = i
+        doc.node(g.Node(name=f"collider_{body.name}", rotation=turns[i], extensions={
+            "KHR_physics_rigid_bodies": {"collider": collider},
+            "OMI_physics_body": {"collider": omi_collider}}), node)
+        body_nodes.append(node)
+    return body_nodes
 
 
 def _omi_document(shapes: list[dict[str, Any]], joints: list[dict[str, Any]],
@@ -479,45 +556,51 @@ def _motion(body: Body, centre: list[float], orientation: list[float]) -> dict[s
     return motion
 
 
-def _add_joint(doc: _Document, doll: Ragdoll, c: Constraint, k: int, rot: F64,
-               poses: list[_Pose], body_nodes: list[int]) -> dict[str, Any]:
-    """Attachment nodes under both bodies, linked by joint ``k``; return its description."""
+def _joint_link(doll: Ragdoll, c: Constraint, rot: F64, poses: list[_Pose]) -> _Link:
+    """A constraint's attachment nodes (parent first) and its description."""
     names = (doll.bodies[c.parent].name, doll.bodies[c.child].name)
-    _link(doc, k, rot @ constraint_frame(c), rot @ np.asarray(c.pivot, np.float64),
-          (c.parent, c.child), (f"joint_{names[1]}_in_{names[0]}", f"joint_{names[1]}_in_{names[1]}"),
-          poses, body_nodes)
     spans = (c.twist_span, c.swing_span1, c.swing_span2)
-    return {"limits": [{"linearAxes": [0, 1, 2], "min": 0.0, "max": 0.0}] + [
+    description = {"limits": [{"linearAxes": [0, 1, 2], "min": 0.0, "max": 0.0}] + [
         {"angularAxes": [axis], "min": -float(s), "max": float(s)} for axis, s in enumerate(spans)]}
+    return _link(rot @ constraint_frame(c), rot @ np.asarray(c.pivot, np.float64),
+                 (c.parent, c.child),
+                 (f"joint_{names[1]}_in_{names[0]}", f"joint_{names[1]}_in_{names[1]}"),
+                 poses, description)
 
 
-def _add_loop_joint(doc: _Document, doll: Ragdoll, c: LoopConstraint, k: int, rot: F64,
-                     poses: list[_Pose], body_nodes: list[int]) -> dict[str, Any]:
-    """A loop constraint: attachment nodes at the pivot (world-aligned) under both bodies,
-    linked by joint ``k``, with the linear axes locked (a ball socket), and the angular
-    ones too for a fixed constraint (a weld); return its description."""
+def _loop_link(doll: Ragdoll, c: LoopConstraint, rot: F64, poses: list[_Pose]) -> _Link:
+    """A loop constraint: attachment nodes at the pivot (world-aligned) under both
+    bodies, with the linear axes locked (a ball socket), and the angular ones too for a
+    fixed constraint (a weld)."""
     names = (doll.bodies[c.body1].name, doll.bodies[c.body2].name)
     stem = f"{'loop' if c.kind == 'point' else 'weld'}_{names[0]}_{names[1]}_in_"
-    _link(doc, k, rot, rot @ np.asarray(c.pivot, np.float64), (c.body1, c.body2),
-          (stem + names[0], stem + names[1]), poses, body_nodes)
     locked = [{"linearAxes": [0, 1, 2], "min": 0.0, "max": 0.0}]
     if c.kind == "fixed":
         locked.append({"angularAxes": [0, 1, 2], "min": 0.0, "max": 0.0})
-    return {"limits": locked}
+    return _link(rot, rot @ np.asarray(c.pivot, np.float64), (c.body1, c.body2),
+                 (stem + names[0], stem + names[1]), poses, {"limits": locked})
 
 
-def _link(doc: _Document, k: int, frame: F64, pivot: F64, bodies: tuple[int, int],
-          names: tuple[str, str], poses: list[_Pose], body_nodes: list[int]) -> None:
-    """Attachment nodes at ``pivot`` with orientation ``frame`` under the two bodies; the
-    first carries the KHR joint ``k`` pointing at the second (collisions between them off)."""
+def _link(frame: F64, pivot: F64, bodies: tuple[int, int], names: tuple[str, str],
+          poses: list[_Pose], description: dict[str, Any]) -> _Link:
+    """Attachment nodes at ``pivot`` with orientation ``frame`` under the two bodies."""
     first, second = bodies
-    t2, q2 = poses[second].local(frame, pivot)
-    t1, q1 = poses[first].local(frame, pivot)
-    other = doc.node(g.Node(name=names[1], translation=t2, rotation=q2), body_nodes[second])
+    t1, m1 = poses[first].local(frame, pivot)
+    t2, m2 = poses[second].local(frame, pivot)
+    return _Link(names, bodies, (t1, t2), (m1, m2), description)
+
+
+def _add_link(doc: _Document, k: int, link: _Link, quats: list[list[float]],
+              body_nodes: list[int]) -> None:
+    """The link's nodes (the second first); the first carries the KHR joint ``k`` pointing
+    at the second (collisions between them off)."""
+    first, second = link.bodies
+    other = doc.node(g.Node(name=link.names[1], translation=link.translations[1],
+                            rotation=quats[1]), body_nodes[second])
     joint = {"connectedNode": other, "joint": k, "enableCollision": False}
-    doc.node(g.Node(name=names[0], translation=t1, rotation=q1, extensions={
-        "KHR_physics_rigid_bodies": {"joint": joint}, "OMI_physics_joint": dict(joint)}),
-        body_nodes[first])
+    doc.node(g.Node(name=link.names[0], translation=link.translations[0], rotation=quats[0],
+                    extensions={"KHR_physics_rigid_bodies": {"joint": joint},
+                                "OMI_physics_joint": dict(joint)}), body_nodes[first])
 
 
 def _collision_filters(doll: Ragdoll) -> list[dict[str, Any]]:
