@@ -72,17 +72,18 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> Ragdoll:
     welds = tuple(replace(c, pivot=frozen_array(unit.point(c.pivot))) for c in welds)
     loops = _loop_constraints(skel, joints, body_parent) + welds  # pivots from the real joints
     up = frozen_array(skel.up, np.float64)
-    bodies, span, friction = _make_bodies(fits, joints, skel, options, mesh_volume(mesh),
-                                          bool(mesh.watertight), up)
+    bodies, axes, span, friction = _make_bodies(fits, joints, skel, options, mesh_volume(mesh),
+                                                bool(mesh.watertight), up)
     tree = [(int(p), i) for i, p in enumerate(body_parent) if p >= 0]
-    constraints = tuple(_constraint(fits, bodies, tree, p, i, skel, joints) for p, i in tree)
+    constraints = tuple(_constraint(fits, bodies, axes, tree, p, i, skel, joints)
+                        for p, i in tree)
     disabled = tuple(sorted({(min(a, b), max(a, b)) for a, b in edges}))
     root = int(np.flatnonzero(body_parent < 0)[0])
     doll = Ragdoll(
         bodies=tuple(bodies), constraints=constraints, disabled_collisions=disabled, root=root,
         up=up, gravity=physics.GRAVITY, vertical_span=span, friction=friction, loops=loops,
     )
-    return replace(doll, diagnostics=_diagnostics(mesh, doll, rounds, options.seed))
+    return replace(doll, diagnostics=_diagnostics(mesh, doll, axes, rounds, options.seed))
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,23 +232,29 @@ def mesh_volume(mesh: Mesh) -> float:
     return abs(float(dots.sum()) / 6.0)
 
 
-def _quat(axes: F64) -> F64:
-    """[x, y, z, w] of a rotation matrix, normalized, w >= 0 (first nonzero positive if w = 0)."""
-    q = np.asarray(Rotation.from_matrix(axes).as_quat(), np.float64)
-    q /= np.linalg.norm(q)
-    lead = q[3] if abs(q[3]) > EPS else q[np.flatnonzero(np.abs(q) > EPS)[0]]
-    return q if lead > 0 else -q
+def _quats(axes: list[F64]) -> list[F64]:
+    """[x, y, z, w] of each rotation matrix, normalized, w >= 0 (first nonzero positive if
+    w = 0): one scipy call, each row normalised as np.linalg.norm does."""
+    out = []
+    for q in np.asarray(Rotation.from_matrix(np.array(axes).reshape(-1, 3, 3)).as_quat(),
+                        np.float64):
+        q = q / math.sqrt(float(q.dot(q)))
+        lead = q[3] if abs(q[3]) > EPS else q[np.flatnonzero(np.abs(q) > EPS)[0]]
+        out.append(q if lead > 0 else -q)
+    return out
 
 
 def _make_bodies(fits: list[Fit], joints: list[int], skel: Skeleton, options: PipelineOptions,
-                 body_volume_hint: float, closed: bool,
-                 up: F64) -> tuple[list[Body], tuple[float, float], ContactFriction]:
-    """The bodies, the model's span along up and its model-wide contact friction."""
+                 body_volume_hint: float, closed: bool, up: F64
+                 ) -> tuple[list[Body], list[F64], tuple[float, float], ContactFriction]:
+    """The bodies, their axes (each Body.axes), the model's span along up and its
+    model-wide contact friction."""
     own = _own_volumes(fits, options.seed)
     rho = _density(own, options, body_volume_hint, closed)
     finished = [f.shape.finish(f.size) for f in fits]
-    quats = [_quat(f.axes) for f in fits]
-    axes = [np.asarray(Rotation.from_quat(q).as_matrix(), np.float64) for q in quats]
+    quats = _quats([f.axes for f in fits])
+    axes = list(np.asarray(Rotation.from_quat(np.array(quats).reshape(-1, 4)).as_matrix(),
+                           np.float64))
     span = physics.vertical_span(up, [s.kind for s, _ in finished], [z for _, z in finished],
                                  axes, [f.centre for f in fits])
     model = physics.model_friction(span)
@@ -262,11 +269,11 @@ def _make_bodies(fits: list[Fit], joints: list[int], skel: Skeleton, options: Pi
             linear_damping=lin, angular_damping=ang,
             friction=physics.contact_friction(model, shape.kind, size),
         ))
-    return bodies, span, model
+    return bodies, axes, span, model
 
 
-def _constraint(fits: list[Fit], bodies: list[Body], tree: list[tuple[int, int]], p: int, c: int,
-                skel: Skeleton, joints: list[int]) -> Constraint:
+def _constraint(fits: list[Fit], bodies: list[Body], axes: list[F64], tree: list[tuple[int, int]],
+                p: int, c: int, skel: Skeleton, joints: list[int]) -> Constraint:
     """Cone twist at the child's joint, twisting along the child's bone."""
     j = joints[c]
     pivot = np.asarray(skel.positions[j], np.float64)
@@ -278,7 +285,7 @@ def _constraint(fits: list[Fit], bodies: list[Body], tree: list[tuple[int, int]]
     span1 = _swing_span(fits[p], child, pivot, twist, s2)
     span2 = _swing_span(fits[p], child, pivot, twist, s1)
     unit_twist = twist / np.linalg.norm(twist)
-    axis1, axis2 = swing_axes(bodies[c].axes, unit_twist)
+    axis1, axis2 = swing_axes(axes[c], unit_twist)
     friction = physics.joint_friction(tree, c, pivot, [b.mass for b in bodies],
                                       [b.position for b in bodies])
     return Constraint(
@@ -305,12 +312,13 @@ def _swing_span(parent: Fit, child: Fit, pivot: F64, twist: F64, motion: F64) ->
     return float(np.clip(theta - beta - gamma, SWING_MIN, SWING_MAX))
 
 
-def _diagnostics(mesh: Mesh, doll: Ragdoll, rounds: int, seed: int) -> dict[str, float]:
-    """Body count, total mass, worst overlaps and vertex coverage."""
+def _diagnostics(mesh: Mesh, doll: Ragdoll, axes: list[F64], rounds: int,
+                 seed: int) -> dict[str, float]:
+    """Body count, total mass, worst overlaps and vertex coverage (``axes``: each Body.axes)."""
     adjacent = adjacent_pairs(doll)
     worst_far, worst_adj = 0.0, 0.0
-    pairs = fitting.near_pairs([_as_fit(x) for x in doll.bodies])
-    ratios = overlap_ratios(doll.bodies, pairs, samples=OVERLAP_SAMPLES, seed=seed)
+    pairs = fitting.near_pairs([_as_fit(x, a) for x, a in zip(doll.bodies, axes, strict=True)])
+    ratios = overlap_ratios(doll.bodies, pairs, samples=OVERLAP_SAMPLES, seed=seed, axes=axes)
     for (a, b), r in zip(pairs, ratios, strict=True):
         if (a, b) in adjacent:
             worst_adj = max(worst_adj, r)
@@ -321,12 +329,12 @@ def _diagnostics(mesh: Mesh, doll: Ragdoll, rounds: int, seed: int) -> dict[str,
         "total_mass": float(sum(b.mass for b in doll.bodies)),
         "max_overlap_nonadjacent": worst_far,
         "max_overlap_adjacent": worst_adj,
-        "coverage": coverage(mesh, doll),
+        "coverage": coverage(mesh, doll, axes=axes),
         "shrink_rounds": rounds,
         "welds": sum(c.kind == "fixed" for c in doll.loops),
     }
 
 
-def _as_fit(b: Body) -> Fit:
+def _as_fit(b: Body, axes: F64) -> Fit:
     size = np.asarray(b.size, np.float64)
-    return Fit(shape_of(b.shape), b.axes, np.asarray(b.position, np.float64), size, size)
+    return Fit(shape_of(b.shape), axes, np.asarray(b.position, np.float64), size, size)

@@ -38,36 +38,44 @@ def overlap_ratio(a: Body, b: Body, *, samples: int, seed: int = 0) -> float:
 
 
 def overlap_ratios(bodies: Sequence[Body], pairs: Sequence[tuple[int, int]], *, samples: int,
-                   seed: int = 0) -> list[float]:
+                   seed: int = 0, axes: Sequence[F64] | None = None) -> list[float]:
     """:func:`overlap_ratio` of each pair of bodies (indices), the same numbers, each body's
-    samples drawn (and each body's frame made) once."""
-    axes = {i: bodies[i].axes for pair in pairs for i in pair}
-    volume = {i: body_volume(bodies[i]) for i in axes}
+    samples placed (and each body's frame made, unless ``axes`` gives them) once, from
+    random numbers drawn once per shape kind (each body's are a fresh stream of ``seed``)."""
+    frame = {i: bodies[i].axes if axes is None else axes[i] for pair in pairs for i in pair}
+    volume = {i: body_volume(bodies[i]) for i in frame}
+    draws: dict[str, tuple[F64, ...]] = {}
     world: dict[int, F64] = {}
     out = []
     for a, b in pairs:
         small, big = (a, b) if volume[a] <= volume[b] else (b, a)
         if small not in world:
             body = bodies[small]
-            local = shape_of(body.shape).sample_inside(body.size, samples, np.random.default_rng(seed))
-            world[small] = local @ axes[small].T + body.position
-        q = (world[small] - bodies[big].position) @ axes[big]
+            shape = shape_of(body.shape)
+            if body.shape not in draws:
+                draws[body.shape] = shape.draws(samples, np.random.default_rng(seed))
+            world[small] = shape.place(body.size, draws[body.shape]) @ frame[small].T + body.position
+        q = (world[small] - bodies[big].position) @ frame[big]
         out.append(float(np.mean(shape_of(bodies[big].shape).level(bodies[big].size, q) <= 1.0)))
     return out
 
 
-def coverage(mesh: Mesh, doll: Ragdoll, *, grow: float = COVERAGE_GROW) -> float:
-    """Share of rigged vertices inside some body grown by ``grow`` (uniform scale about centre)."""
+def coverage(mesh: Mesh, doll: Ragdoll, *, grow: float = COVERAGE_GROW,
+             axes: Sequence[F64] | None = None) -> float:
+    """Share of rigged vertices inside some body grown by ``grow`` (uniform scale about
+    centre); ``axes`` are the bodies' frames when already made."""
     verts = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.rig_mask, bool)]
     if len(verts) == 0:
         return 1.0
     inside = np.zeros(len(verts), bool)
     tree = cKDTree(verts, balanced_tree=False, compact_nodes=False)  # faster to build; same balls
-    for body in doll.bodies:
+    for i, body in enumerate(doll.bodies):
         reach = (1.0 + grow) * support_radius(body)
         idx = np.asarray(tree.query_ball_point(body.position, reach), np.int64)
         if len(idx):
-            inside[idx] |= body_level(body, verts[idx]) <= 1.0 + grow
+            frame = body.axes if axes is None else axes[i]
+            local = (verts[idx] - body.position) @ frame
+            inside[idx] |= shape_of(body.shape).level(body.size, local) <= 1.0 + grow
     return float(inside.mean())
 
 

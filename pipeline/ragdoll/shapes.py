@@ -77,8 +77,9 @@ def quantile(x: F64, q: float) -> float:
 
 
 def _unit_ball(n: int, rng: np.random.Generator) -> F64:
-    """(n, 3) points uniform in the unit ball."""
-    ball = rng.normal(size=(n, 3))
+    """(n, 3) points uniform in the unit ball (standard_normal: the numbers rng.normal
+    gives, a little faster)."""
+    ball = rng.standard_normal((n, 3))
     ball *= (rng.random(n) ** (1.0 / 3.0) / row_norms(ball))[:, None]
     return ball
 
@@ -113,9 +114,18 @@ class Shape(ABC):
     def surface_points(self, size: F64) -> F64:
         """(k, 3) points on the surface, local frame."""
 
-    @abstractmethod
     def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
         """(n, 3) points uniformly distributed inside, local frame."""
+        return self.place(size, self.draws(n, rng))
+
+    def draws(self, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
+        """The random numbers :meth:`place` makes n samples of, drawn from ``rng``: n points
+        in the unit ball (the same stream for every shape kind)."""
+        return (_unit_ball(n, rng),)
+
+    @abstractmethod
+    def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
+        """The samples :meth:`draws` stand for, inside a body of this size (local frame)."""
 
     @abstractmethod
     def radius(self, size: F64) -> float:
@@ -191,8 +201,8 @@ class Ellipsoid(Shape):
     def surface_points(self, size: F64) -> F64:
         return _SPHERE * size
 
-    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
-        return _unit_ball(n, rng) * size
+    def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
+        return draws[0] * size
 
     def radius(self, size: F64) -> float:
         return float(np.asarray(size, np.float64).max())
@@ -218,8 +228,8 @@ class Sphere(Shape):
     def surface_points(self, size: F64) -> F64:
         return np.asarray(_SPHERE * size[0], np.float64)
 
-    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
-        return np.asarray(_unit_ball(n, rng) * size[0], np.float64)
+    def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
+        return np.asarray(draws[0] * size[0], np.float64)
 
     def radius(self, size: F64) -> float:
         return float(np.asarray(size, np.float64).max())
@@ -252,9 +262,11 @@ class Box(Shape):
         cube = _SPHERE / np.abs(_SPHERE).max(axis=1, keepdims=True)
         return np.vstack([cube, _CORNERS]) * size
 
-    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
-        _unit_ball(n, rng)  # the same random stream for every shape kind
-        return (rng.random((n, 3)) * 2.0 - 1.0) * size
+    def draws(self, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
+        return _unit_ball(n, rng), rng.random((n, 3))  # the ball: the same stream for every kind
+
+    def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
+        return (draws[1] * 2.0 - 1.0) * size
 
     def radius(self, size: F64) -> float:
         return float(np.linalg.norm(np.asarray(size, np.float64)))
@@ -309,12 +321,16 @@ class Capsule(Shape):
         ring[:, 1] = s[:, 1] * h
         return np.vstack([caps, ring])
 
-    def sample_inside(self, size: F64, n: int, rng: np.random.Generator) -> F64:
-        ball = _unit_ball(n, rng)
+    def draws(self, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
+        """The unit ball, then which points lie in the cylinder, their radii and heights."""
+        return _unit_ball(n, rng), rng.random(n), rng.random(n), rng.random(n)
+
+    def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
+        ball, part, radii, heights = draws
         r, h = float(size[0]), float(size[1])
-        in_cyl = np.flatnonzero(rng.random(n) < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r))
-        radial = np.sqrt(rng.random(n)[in_cyl]) * r
-        y = (rng.random(n)[in_cyl] * 2.0 - 1.0) * h
+        in_cyl = np.flatnonzero(part < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r))
+        radial = np.sqrt(radii[in_cyl]) * r
+        y = (heights[in_cyl] * 2.0 - 1.0) * h
         pts = ball * r
         pts[:, 1] += np.where(ball[:, 1] >= 0, h, -h)  # the caps' centres
         x, z = ball[in_cyl, 0], ball[in_cyl, 2]
