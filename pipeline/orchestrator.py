@@ -132,16 +132,17 @@ def run_pipeline(
     if px is not None:
         with timer.stage("transfer"):
             skel, skin = proxy.transfer(px, skel, skin)
-    motion = None
+    motion, xml = None, None
     if opts.physics_preview and doll.bodies:
         with timer.stage("physics_preview") as report:
-            motion = preview.run(original, skel, doll, progress=report)
+            xml = mjcf.to_mjcf(doll, skel)  # the model simulated, then ragdoll.xml
+            motion = preview.run(original, skel, doll, progress=report, model_xml=xml)
     with timer.stage("export"):
         arrays = gltf.mesh_arrays(original, skel, skin)  # rigged.glb's and preview.glb's mesh
         artifacts = {
             "skeleton.json": documents.skeleton_json(skel),
             "ragdoll.json": ragdoll_json.to_json(doll, skel),
-            "ragdoll.xml": mjcf.to_mjcf(doll, skel),
+            "ragdoll.xml": mjcf.to_mjcf(doll, skel) if xml is None else xml,
             "rigged.glb": gltf.export_glb(original, skel, skin, doll, options=opts,
                                           arrays=arrays),
         }

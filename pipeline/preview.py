@@ -45,14 +45,17 @@ def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
 
 
 def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_SECONDS,
-        fps: int = PREVIEW_FPS, progress: Progress | None = None) -> PhysicsPreview:
+        fps: int = PREVIEW_FPS, progress: Progress | None = None,
+        model_xml: bytes | None = None) -> PhysicsPreview:
     """Simulate the drop and sample every joint's world rotation and position.
 
     ``progress(f)`` is called with the simulated share of the drop every
-    PROGRESS_EVERY_FRAMES frames (it may raise to stop the run).
+    PROGRESS_EVERY_FRAMES frames (it may raise to stop the run). ``model_xml`` is
+    ``mjcf.to_mjcf(doll, skel)`` when already made.
     """
     report = progress or (lambda f: None)
-    model = mujoco.MjModel.from_xml_string(mjcf.to_mjcf(doll, skel).decode())
+    xml = mjcf.to_mjcf(doll, skel) if model_xml is None else model_xml
+    model = mujoco.MjModel.from_xml_string(xml.decode())
     model.opt.noslip_iterations = PREVIEW_NOSLIP_ITERATIONS
     data = mujoco.MjData(model)
     up = np.asarray(doll.up, np.float64)

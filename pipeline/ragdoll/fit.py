@@ -325,7 +325,9 @@ def apart(a: Fit, b: Fit) -> bool:
 
 
 def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:
+    """Share of OVERLAP_SAMPLES // 4 random points of the smaller body inside the other (the
+    count over the number, as np.mean of the booleans gives it)."""
     small, big = (a, b) if a.volume() <= b.volume() else (b, a)
     pts = small.sample_inside(OVERLAP_SAMPLES // 4, rng)
-    return float(np.mean(big.level(pts) <= 1.0))
+    return int(np.count_nonzero(big.level(pts) <= 1.0)) / len(pts)
 

@@ -56,7 +56,8 @@ def overlap_ratios(bodies: Sequence[Body], pairs: Sequence[tuple[int, int]], *, 
                 draws[body.shape] = shape.draws(samples, np.random.default_rng(seed))
             world[small] = shape.place(body.size, draws[body.shape]) @ frame[small].T + body.position
         q = (world[small] - bodies[big].position) @ frame[big]
-        out.append(float(np.mean(shape_of(bodies[big].shape).level(bodies[big].size, q) <= 1.0)))
+        inside = shape_of(bodies[big].shape).level(bodies[big].size, q) <= 1.0
+        out.append(int(np.count_nonzero(inside)) / len(inside))  # np.mean's number
     return out
 
 
