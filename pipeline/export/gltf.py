@@ -157,6 +157,18 @@ def _quats_of_matrices(ms: F64) -> list[list[float]]:
     return out
 
 
+def compose_quats(p: F64, q: F64) -> F64:
+    """(n, 4) xyzw products p q of quaternions (either one may be a single (4,)), by scipy's
+    own formula and order of operations (its Rotation product, without its per-rotation
+    overhead); not normalised (Rotation.from_quat normalises, as the product does)."""
+    p, q = np.asarray(p, np.float64), np.asarray(q, np.float64)
+    px, py, pz, pw = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qx, qy, qz, qw = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    cx, cy, cz = py * qz - pz * qy, pz * qx - px * qz, px * qy - py * qx
+    return np.stack([pw * qx + qw * px + cx, pw * qy + qw * py + cy, pw * qz + qw * pz + cz,
+                     pw * qw - px * qx - py * qy - pz * qz], axis=-1)
+
+
 def _matrices_of_quats(qs: F64) -> F64:
     """(n, 3, 3) rotation matrices of (n, 4) xyzw quaternions (one scipy call)."""
     return np.asarray(Rotation.from_quat(np.asarray(qs, np.float64).reshape(-1, 4)).as_matrix())
@@ -641,7 +653,8 @@ def preview_local_poses(skel: Skeleton, preview: PhysicsPreview, rot: F64
     its parent node, in the glTF frame (``rot`` takes the mesh's up onto +Y)."""
     world = Rotation.from_quat(np.asarray(preview.rotations, np.float64).reshape(-1, 4))
     turn = Rotation.from_matrix(rot)
-    world = (turn * world * turn.inv())
+    world = Rotation.from_quat(compose_quats(turn.as_quat(), world.as_quat()))  # turn * world
+    world = Rotation.from_quat(compose_quats(world.as_quat(), turn.inv().as_quat()))  # * turn^-1
     frames, joints = preview.rotations.shape[:2]
     world_m = world.as_matrix().reshape(frames, joints, 3, 3)
     pos = np.asarray(preview.positions, np.float64) @ rot.T
