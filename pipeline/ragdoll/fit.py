@@ -118,8 +118,9 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     label = cand[:, 0].copy()
     mixed = np.flatnonzero((cand[:, 1] != cand[:, 0]) | (cand[:, 2] != cand[:, 0]))
     if len(mixed):  # a face within one segment needs no distances
-        dist = np.stack([bone_distance(samples[mixed], cand[mixed, k], skel) for k in range(3)],
-                        axis=1)
+        ends = bone_ends(skel)
+        dist = np.stack([bone_distance(samples[mixed], cand[mixed, k], skel, ends)
+                         for k in range(3)], axis=1)
         label[mixed] = cand[mixed, np.argmin(dist, axis=1)]
     return np.vstack([verts[rigged], samples]), np.concatenate([owner[rigged], label])
 
@@ -130,15 +131,23 @@ def vertex_points(pts: F64, group: I64, n_vert: int) -> F64:
     return pts[own] if len(own) else pts[group]
 
 
-def bone_distance(points: F64, joint: I64, skel: Skeleton) -> F64:
-    """Distance from each point to the nearest bone leaving its joint (joint -> a child)."""
+def bone_ends(skel: Skeleton) -> F64:
+    """(joints, w, 3) far ends of the bones leaving each joint (its children, repeated to
+    the largest child count w; the joint itself when it has none)."""
     parents = np.asarray(skel.parents, np.int64)
     pos = np.asarray(skel.positions, np.float64)
     kids = [np.flatnonzero(parents == j) for j in range(len(parents))]
     width = max(1, max(len(k) for k in kids))
-    ends = np.array([[pos[k[i % len(k)]] if len(k) else pos[j] for i in range(width)]
+    return np.array([[pos[k[i % len(k)]] if len(k) else pos[j] for i in range(width)]
                      for j, k in enumerate(kids)])
-    a = np.broadcast_to(pos[joint][:, None, :], (len(joint), width, 3))
+
+
+def bone_distance(points: F64, joint: I64, skel: Skeleton, ends: F64 | None = None) -> F64:
+    """Distance from each point to the nearest bone leaving its joint (joint -> a child);
+    ``ends`` is :func:`bone_ends` of the skeleton when already made."""
+    ends = bone_ends(skel) if ends is None else ends
+    pos = np.asarray(skel.positions, np.float64)
+    a = np.broadcast_to(pos[joint][:, None, :], (len(joint), ends.shape[1], 3))
     return np.asarray(geometry.paired_segment_distance(points, a, ends[joint]).min(axis=1),
                       np.float64)
 
