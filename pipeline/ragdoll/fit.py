@@ -278,7 +278,9 @@ def _fit_in_frame(pts: F64, axes: F64, shape: Shape, scale: float) -> Fit:
 def cover(fits: list[Fit], points: list[F64]) -> None:
     """Grow bodies toward their segment's points that no body contains."""
     allpts = np.vstack(points)
-    tree = cKDTree(allpts)
+    # faster to build; the held points are those of level <= 1, all well within the ball
+    # every tree shape finds
+    tree = cKDTree(allpts, balanced_tree=False, compact_nodes=False)
     start = np.cumsum([0] + [len(p) for p in points])
     held = [_held(f, allpts, tree) for f in fits]
     for _ in range(MAX_COVER_ROUNDS):
