@@ -194,7 +194,7 @@ def _own_volumes(fits: list[Fit], seed: int) -> F64:
         pts = f.sample_inside(OVERLAP_SAMPLES, rng)
         k = np.ones(len(pts))
         for j in sorted(near[i]):
-            k += fits[j].level(pts) <= 1.0
+            k += fits[j].inside(pts)
         out[i] = f.volume() * float(np.mean(1.0 / k))
     return out
 

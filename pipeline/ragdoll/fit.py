@@ -11,10 +11,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline import geometry
-from autoragdoll.pipeline.ragdoll.shapes import EPS, Shape, quantile, quantiles, row_norms
+from autoragdoll.pipeline.ragdoll.shapes import (
+    EPS,
+    Shape,
+    inside,
+    quantile,
+    quantiles,
+    row_norms,
+)
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
 
 # Fitting: share of a segment's vertices the fitted body contains; percentile of the extent.
@@ -68,6 +76,10 @@ class Fit:
     def level(self, world: F64) -> F64:
         """Shape level of world points (n, 3)."""
         return self.shape.level(self.size, (world - self.centre) @ self.axes)
+
+    def inside(self, world: F64) -> NDArray[np.bool_]:
+        """Whether each world point (n, 3) is inside (see :func:`shapes.inside`)."""
+        return inside(self.shape, self.size, self.centre, self.axes, world)
 
     def surface(self) -> F64:
         """(k, 3) world points on the surface."""
@@ -340,5 +352,5 @@ def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:
     count over the number, as np.mean of the booleans gives it)."""
     small, big = (a, b) if a.volume() <= b.volume() else (b, a)
     pts = small.sample_inside(OVERLAP_SAMPLES // 4, rng)
-    return int(np.count_nonzero(big.level(pts) <= 1.0)) / len(pts)
+    return int(np.count_nonzero(big.inside(pts))) / len(pts)
 

@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.ragdoll.shapes import shape_of
+from autoragdoll.pipeline.ragdoll.shapes import inside, shape_of
 from autoragdoll.pipeline.results import F64, Body, Mesh, Ragdoll
 
 # Coverage counts a vertex inside a body grown (scaled about its centre) by this share.
@@ -55,9 +55,9 @@ def overlap_ratios(bodies: Sequence[Body], pairs: Sequence[tuple[int, int]], *, 
             if body.shape not in draws:
                 draws[body.shape] = shape.draws(samples, np.random.default_rng(seed))
             world[small] = shape.place(body.size, draws[body.shape]) @ frame[small].T + body.position
-        q = (world[small] - bodies[big].position) @ frame[big]
-        inside = shape_of(bodies[big].shape).level(bodies[big].size, q) <= 1.0
-        out.append(int(np.count_nonzero(inside)) / len(inside))  # np.mean's number
+        held = inside(shape_of(bodies[big].shape), bodies[big].size, bodies[big].position,
+                      frame[big], world[small])
+        out.append(int(np.count_nonzero(held)) / len(held))  # np.mean's number
     return out
 
 

@@ -13,6 +13,7 @@ from abc import ABC, abstractmethod
 from typing import ClassVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from autoragdoll.pipeline.results import F64, SHAPE_KINDS, ShapeKind
 
@@ -21,6 +22,9 @@ EPS = 1e-12
 SURFACE_SAMPLES = 700
 # A capsule whose half-height is at most this share of its radius is a sphere.
 SPHERE_SHARE = 1e-3
+# A point of level <= 1 lies within its body's reach; inside() computes levels only for the
+# points within the reach grown by this share (far above the rounding of the distances).
+REACH_SLACK = 1e-9
 
 
 def _unit_surface(n: int) -> F64:
@@ -387,6 +391,20 @@ class Capsule(Shape):
         if size[1] <= SPHERE_SHARE * size[0]:
             return SPHERES, size[:1].copy()
         return self, size.copy()
+
+
+def inside(shape: Shape, size: F64, centre: F64, axes: F64, world: F64) -> NDArray[np.bool_]:
+    """Whether each world point (n, 3) is inside the body (level <= 1) of this shape, size,
+    centre and axes (columns: local X, Y, Z); levels are computed only for the points
+    within its reach, the others lying outside."""
+    d = world - centre
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    reach = shape.reach(size) * (1.0 + REACH_SLACK)
+    near = np.flatnonzero(x * x + y * y + z * z <= reach * reach)
+    out = np.zeros(len(d), bool)
+    if len(near):
+        out[near] = shape.level(size, d[near] @ axes) <= 1.0
+    return out
 
 
 SPHERES = Sphere()
