@@ -18,6 +18,7 @@ from autoragdoll.pipeline import geometry
 from autoragdoll.pipeline.ragdoll.shapes import (
     EPS,
     Shape,
+    clear_of,
     inside,
     quantile,
     quantiles,
@@ -344,7 +345,8 @@ def near_pairs(fits: list[Fit]) -> list[tuple[int, int]]:
 def apart(a: Fit, b: Fit) -> bool:
     """True when each body's surface samples lie outside the other grown by SEPARATION_GAP."""
     lim = 1.0 + SEPARATION_GAP
-    return bool(b.level(a.surface()).min() > lim and a.level(b.surface()).min() > lim)
+    return (clear_of(b.shape, b.size, b.centre, b.axes, a.surface(), lim)
+            and clear_of(a.shape, a.size, a.centre, a.axes, b.surface(), lim))
 
 
 def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:

@@ -15,7 +15,7 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from autoragdoll.pipeline.results import F64, SHAPE_KINDS, ShapeKind
+from autoragdoll.pipeline.results import F64, I64, SHAPE_KINDS, ShapeKind
 
 EPS = 1e-12
 # Deterministic surface directions per body (see surface_points).
@@ -398,13 +398,28 @@ def inside(shape: Shape, size: F64, centre: F64, axes: F64, world: F64) -> NDArr
     centre and axes (columns: local X, Y, Z); levels are computed only for the points
     within its reach, the others lying outside."""
     d = world - centre
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
-    reach = shape.reach(size) * (1.0 + REACH_SLACK)
-    near = np.flatnonzero(x * x + y * y + z * z <= reach * reach)
+    near = _within(d, shape.reach(size))
     out = np.zeros(len(d), bool)
     if len(near):
         out[near] = shape.level(size, d[near] @ axes) <= 1.0
     return out
+
+
+def clear_of(shape: Shape, size: F64, centre: F64, axes: F64, world: F64, grown: float) -> bool:
+    """True when every world point (n, 3) lies outside the body grown to level ``grown``
+    (level > grown, as ``level(...).min() > grown`` says); levels are computed only for the
+    points within the grown reach."""
+    d = world - centre
+    near = _within(d, shape.reach(size) * grown)
+    return bool(np.all(shape.level(size, d[near] @ axes) > grown)) if len(near) else True
+
+
+def _within(d: F64, reach: float) -> I64:
+    """Indices of the offsets d (n, 3) not farther than ``reach`` (grown by REACH_SLACK);
+    a NaN offset counts as within."""
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    r = reach * (1.0 + REACH_SLACK)
+    return np.flatnonzero(~(x * x + y * y + z * z > r * r))
 
 
 SPHERES = Sphere()
