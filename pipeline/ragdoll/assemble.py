@@ -23,7 +23,7 @@ from autoragdoll.pipeline.ragdoll.measure import (
     overlap_ratios,
     swing_axes,
 )
-from autoragdoll.pipeline.ragdoll.shapes import EPS, shape_of
+from autoragdoll.pipeline.ragdoll.shapes import EPS, shape_of, vector_norm
 from autoragdoll.pipeline.results import (
     F64,
     I64,
@@ -284,7 +284,7 @@ def _constraint(fits: list[Fit], bodies: list[Body], axes: list[F64], tree: list
     s1, s2 = swing_axes(child.axes, twist)
     span1 = _swing_span(fits[p], child, pivot, twist, s2)
     span2 = _swing_span(fits[p], child, pivot, twist, s1)
-    unit_twist = twist / np.linalg.norm(twist)
+    unit_twist = twist / vector_norm(twist)
     axis1, axis2 = swing_axes(axes[c], unit_twist)
     friction = physics.joint_friction(tree, c, pivot, [b.mass for b in bodies],
                                       [b.position for b in bodies])
@@ -301,13 +301,13 @@ def _swing_span(parent: Fit, child: Fit, pivot: F64, twist: F64, motion: F64) ->
     the parent's and the child's angular half-widths seen from the pivot; [10, 150] degrees.
     """
     back = parent.centre - pivot
-    dist = float(np.linalg.norm(back))
+    dist = vector_norm(back)
     along, across = float(back @ twist), float(abs(back @ motion))
     if dist <= EPS or math.hypot(along, across) < SWING_PLANE_SHARE * dist:
         return SWING_MAX
     theta = math.atan2(across, along)
     beta = math.atan2(parent.support(motion), dist)
-    reach = max(float(np.linalg.norm(child.centre - pivot)), EPS)
+    reach = max(vector_norm(child.centre - pivot), EPS)
     gamma = math.atan2(child.support(motion), reach)
     return float(np.clip(theta - beta - gamma, SWING_MIN, SWING_MAX))
 

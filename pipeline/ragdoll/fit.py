@@ -23,6 +23,7 @@ from autoragdoll.pipeline.ragdoll.shapes import (
     quantile,
     quantiles,
     row_norms,
+    vector_norm,
 )
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
 
@@ -95,7 +96,7 @@ class Fit:
 
     def support(self, u: F64) -> float:
         """Half-width along world direction u (centre to the tangent plane)."""
-        d = self.axes.T @ (np.asarray(u, np.float64) / max(float(np.linalg.norm(u)), EPS))
+        d = self.axes.T @ (np.asarray(u, np.float64) / max(vector_norm(u), EPS))
         return self.shape.support(self.size, d)
 
     def sample_inside(self, n: int, rng: np.random.Generator) -> F64:
@@ -199,7 +200,7 @@ def bone_direction(skel: Skeleton, j: int, centroid: F64) -> F64 | None:
     kids = np.flatnonzero(np.asarray(skel.parents) == j)
     target = skel.positions[kids[0]] if len(kids) == 1 else centroid
     d = np.asarray(target, np.float64) - skel.positions[j]
-    n = float(np.linalg.norm(d))
+    n = vector_norm(d)
     return d / n if n > EPS else None
 
 
@@ -209,10 +210,10 @@ def _frame(y: F64, pts: F64) -> F64:
     flat = flat - np.outer(flat @ y, y)
     _, vecs = np.linalg.eigh(flat.T @ flat)
     x = vecs[:, 2] - (vecs[:, 2] @ y) * y
-    if np.linalg.norm(x) < MIN_AXIS_NORM:
+    if vector_norm(x) < MIN_AXIS_NORM:
         x = np.eye(3)[int(np.argmin(np.abs(y)))]
         x = x - (x @ y) * y
-    x /= np.linalg.norm(x)
+    x /= vector_norm(x)
     x = x if x[int(np.argmax(np.abs(x)))] > 0 else -x
     return np.stack([x, y, np.cross(x, y)], axis=1)
 

@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.ragdoll.shapes import inside, shape_of
+from autoragdoll.pipeline.ragdoll.shapes import inside, shape_of, vector_norm
 from autoragdoll.pipeline.results import F64, Body, Mesh, Ragdoll
 
 # Coverage counts a vertex inside a body grown (scaled about its centre) by this share.
@@ -99,7 +99,7 @@ def swing_axes(child_axes: F64, twist: F64) -> tuple[F64, F64]:
     """
     for k in (0, 2, 1):
         v = child_axes[:, k] - (child_axes[:, k] @ twist) * twist
-        n = float(np.linalg.norm(v))
+        n = vector_norm(v)
         if n > MIN_SWING_NORM:
             s1 = v / n
             return s1, np.cross(twist, s1)

@@ -20,7 +20,7 @@ from autoragdoll.pipeline.ragdoll.fit import (
     overlap,
 )
 from autoragdoll.pipeline.ragdoll.measure import COVERAGE_GROW
-from autoragdoll.pipeline.ragdoll.shapes import EPS
+from autoragdoll.pipeline.ragdoll.shapes import EPS, vector_norm
 from autoragdoll.pipeline.results import F64, LoopConstraint, Mesh, frozen_array
 
 # Adjacent bodies may overlap near the joint (their collisions are off), but at most this share
@@ -158,7 +158,7 @@ def _keeps_apart(trial: Fit, i: int, fits: list[Fit], adjacent: set[tuple[int, i
     """True when ``trial`` in place of body i keeps every separation rule."""
     gap = 1.0 + SEPARATION_GAP
     for j, g in enumerate(fits):
-        if j == i or np.linalg.norm(g.centre - trial.centre) > (trial.reach() + g.reach()) * gap:
+        if j == i or vector_norm(g.centre - trial.centre) > (trial.reach() + g.reach()) * gap:
             continue
         if (min(i, j), max(i, j)) in adjacent:
             if overlap(trial, g, rng) > ADJACENT_OVERLAP_LIMIT:
@@ -206,7 +206,7 @@ def _cut(f: Fit, toward: F64, mode: str = "mixed") -> bool:
     ``mixed`` cuts every local axis by how much it faces ``toward``; ``axial`` only the
     axis facing it most (a capsule's length), ``radial`` only the others (its radius).
     """
-    n = float(np.linalg.norm(toward))
+    n = vector_norm(toward)
     d = f.axes.T @ (toward / n) if n > EPS else np.array([0.0, 1.0, 0.0])
     w = d * d
     if mode != "mixed":

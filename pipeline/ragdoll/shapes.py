@@ -37,6 +37,8 @@ def _unit_surface(n: int) -> F64:
 
 
 _SPHERE = _unit_surface(SURFACE_SAMPLES)
+_SPHERE_CAP = np.where(_SPHERE[:, 1:2] >= 0, 1.0, -1.0)  # a capsule's cap of each direction
+_SPHERE_RING = np.maximum(np.hypot(_SPHERE[:, 0], _SPHERE[:, 2]), EPS)[:, None]  # ring radius
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
 
 
@@ -45,6 +47,13 @@ def row_norms(v: F64) -> F64:
     order, without its slow reduction over a short axis."""
     x, y, z = v[:, 0], v[:, 1], v[:, 2]
     return np.asarray(np.sqrt(x * x + y * y + z * z), np.float64)
+
+
+def vector_norm(v: F64) -> float:
+    """np.linalg.norm(v) of a vector, the same number (the square root of its ravelled dot
+    product with itself) without its overhead."""
+    flat = np.asarray(v, np.float64).ravel(order="K")
+    return math.sqrt(float(flat.dot(flat)))
 
 
 def quantiles(x: F64, qs: tuple[float, ...]) -> list[float]:
@@ -138,7 +147,7 @@ class Shape(ABC):
     def reach(self, size: F64) -> float:
         """A centred radius holding the body, as bodies being fitted are bounded
         (for an ellipsoid the length of its radii vector, looser than :meth:`radius`)."""
-        return float(np.linalg.norm(size))
+        return vector_norm(size)
 
     def length(self, size: F64) -> float:
         """Characteristic length (m) of the body: its longest extent."""
@@ -273,7 +282,7 @@ class Box(Shape):
         return (draws[1] * 2.0 - 1.0) * size
 
     def radius(self, size: F64) -> float:
-        return float(np.linalg.norm(np.asarray(size, np.float64)))
+        return vector_norm(size)
 
 
 class Capsule(Shape):
@@ -320,8 +329,8 @@ class Capsule(Shape):
     def surface_points(self, size: F64) -> F64:
         s = _SPHERE
         r, h = float(size[0]), float(size[1])
-        caps = s * r + np.where(s[:, 1:2] >= 0, 1.0, -1.0) * np.array([0.0, h, 0.0])
-        ring = s * np.array([r, 0.0, r]) / np.maximum(np.hypot(s[:, 0], s[:, 2]), EPS)[:, None]
+        caps = s * r + _SPHERE_CAP * np.array([0.0, h, 0.0])
+        ring = s * np.array([r, 0.0, r]) / _SPHERE_RING
         ring[:, 1] = s[:, 1] * h
         return np.vstack([caps, ring])
 
@@ -373,7 +382,7 @@ class Capsule(Shape):
         dr = step * r * (w[0] + w[2]) / 2.0 + (dy - dh)
         dr = min(dr, r - float(floor[0]))
         radial = np.array([d[0], 0.0, d[2]])
-        radial = radial / max(float(np.linalg.norm(radial)), EPS)
+        radial = radial / max(vector_norm(radial), EPS)
         shift = -np.sign(d[1]) * dh * np.array([0.0, 1.0, 0.0]) - dr * radial
         return np.array([r - dr, h - dh]), shift
 
