@@ -204,10 +204,10 @@ def bone_direction(skel: Skeleton, j: int, centroid: F64) -> F64 | None:
     return d / n if n > EPS else None
 
 
-def _frame(y: F64, pts: F64) -> F64:
-    """Right-handed axes with local Y = y and local X = the widest spread normal to it."""
-    flat = pts - pts.mean(axis=0)
-    flat = flat - np.outer(flat @ y, y)
+def _frame(y: F64, centred: F64) -> F64:
+    """Right-handed axes with local Y = y and local X = the widest spread normal to it, of
+    points less their mean."""
+    flat = centred - np.outer(centred @ y, y)
     _, vecs = np.linalg.eigh(flat.T @ flat)
     x = vecs[:, 2] - (vecs[:, 2] @ y) * y
     if vector_norm(x) < MIN_AXIS_NORM:
@@ -218,10 +218,10 @@ def _frame(y: F64, pts: F64) -> F64:
     return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
-def _pca_y(pts: F64, toward: F64) -> F64:
-    """First principal axis, pointing along ``toward`` (or its largest component positive)."""
-    c = pts - pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(c.T @ c)
+def _pca_y(centred: F64, toward: F64) -> F64:
+    """First principal axis of points less their mean, pointing along ``toward`` (or its
+    largest component positive)."""
+    _, vecs = np.linalg.eigh(centred.T @ centred)
     y = vecs[:, 2]
     s = y @ toward
     if abs(s) < MIN_ALIGNMENT:
@@ -237,18 +237,21 @@ def fit_segment(pts: F64, skel: Skeleton, j: int, shape: Shape, scale: float, *,
     """
     kids = np.flatnonzero(np.asarray(skel.parents) == j)
     if whole:
-        return _fit_in_frame(pts, _frame(_pca_y(pts, pts.mean(axis=0) - skel.positions[j]), pts),
+        centroid = pts.mean(axis=0)
+        centred = pts - centroid
+        return _fit_in_frame(pts, _frame(_pca_y(centred, centroid - skel.positions[j]), centred),
                              shape, scale)
     if len(kids) == 1:
         pts = _limb_core(pts, skel.positions[j], skel.positions[kids[0]])
     centroid = pts.mean(axis=0)
+    centred = pts - centroid
     bone = bone_direction(skel, j, centroid)
     toward = bone if bone is not None else centroid - skel.positions[j]
-    pca = _fit_in_frame(pts, _frame(_pca_y(pts, toward), pts), shape, scale)
+    pca = _fit_in_frame(pts, _frame(_pca_y(centred, toward), centred), shape, scale)
     if bone is None or len(pts) < 4:
         return pca
-    limb = _fit_in_frame(pts, _frame(bone, pts), shape, scale)
-    is_limb = int((np.asarray(skel.parents) == j).sum()) == 1
+    limb = _fit_in_frame(pts, _frame(bone, centred), shape, scale)
+    is_limb = len(kids) == 1
     slack = LIMB_FRAME_SLACK if is_limb else 1.0
     return limb if limb.volume() <= slack * pca.volume() else pca
 
