@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from autoragdoll.pipeline.ragdoll.shapes import EPS, shape_of
+from autoragdoll.pipeline.ragdoll.shapes import EPS, shape_of, vector_norm
 from autoragdoll.pipeline.results import F64, ContactFriction
 
 GRAVITY = 9.81
@@ -64,7 +64,7 @@ def joint_friction(tree: Sequence[tuple[int, int]], child: int, pivot: F64,
     for parent, kid in tree:
         if parent in below:
             below.add(kid)
-    moment = sum(masses[k] * float(np.linalg.norm(np.asarray(positions[k]) - pivot)) for k in below)
+    moment = sum(masses[k] * vector_norm(np.asarray(positions[k]) - pivot) for k in below)
     return JOINT_FRICTION_SHARE * GRAVITY * moment
 
 
@@ -73,7 +73,7 @@ def vertical_span(up: F64, shapes: Sequence[str], sizes: Sequence[F64], axes: Se
     """Lowest and highest point along ``up`` of bodies (kinds, sizes, world axes, centres)."""
     up = np.asarray(up, np.float64)
     lows, highs = [], []
-    d_world = up / max(float(np.linalg.norm(up)), EPS)
+    d_world = up / max(vector_norm(up), EPS)
     for kind, size, ax, pos in zip(shapes, sizes, axes, positions, strict=True):
         h = shape_of(kind).support(np.asarray(size), ax.T @ d_world)
         c = float(np.asarray(pos) @ up)
