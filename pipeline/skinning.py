@@ -55,7 +55,6 @@ from autoragdoll.pipeline.geometry import (
     RAY_EPS_REL,
     TINY,
     RigSurface,
-    cross_rows,
     model_size,
     segment_params,
     submesh,
@@ -216,40 +215,71 @@ def _heat_sources(
     seen = np.isfinite(best)
     tie = visible & (masked <= best[:, None] * (1.0 + TIE_RTOL) + dmin * TIE_RTOL)
     share = tie / np.maximum(tie.sum(axis=1, keepdims=True), 1)
-    rows = np.repeat(np.arange(len(ids)), ids.shape[1])
-    target = np.zeros((len(ids), n_drivers), dtype=np.float64)
-    np.add.at(target, (rows, bone_driver[ids].ravel()), share.ravel())
+    # summed in order like np.add.at, over the tied candidates only (the rest add 0)
+    row, col = np.nonzero(tie)
+    cell = row * n_drivers + bone_driver[ids[row, col]]
+    target = np.bincount(cell, weights=share[row, col],
+                         minlength=len(ids) * n_drivers).reshape(len(ids), n_drivers)
     heat = np.where(seen, HEAT_C / np.maximum(np.where(seen, best, 1.0), dmin) ** 2, 0.0)
     return heat, target
 
 
 def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
-    """Cotangent stiffness matrix (n, n) with cotangents clamped >= 0, and vertex areas (n,)."""
+    """Cotangent stiffness matrix (n, n) with cotangents clamped >= 0, and vertex areas (n,).
+
+    One coordinate plane at a time (no (m, 3, 3) corners), with the sums ``cross_rows``,
+    ``np.linalg.norm`` and ``np.einsum`` make.
+    """
     n = len(verts)
-    tri = verts[faces]
-    # |e1 x e2| is twice the face area at every corner
-    double_area = np.linalg.norm(cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    safe = np.where(double_area > 0.0, double_area, 1.0)
-    cot = np.zeros((len(faces), 3), dtype=np.float64)
-    for c in range(3):
-        e1 = tri[:, (c + 1) % 3] - tri[:, c]
-        e2 = tri[:, (c + 2) % 3] - tri[:, c]
-        cot[:, c] = np.where(double_area > 0.0, np.einsum("fk,fk->f", e1, e2) / safe, 0.0)
-    cot = np.clip(cot, 0.0, None)
-    del tri, e1, e2, safe
+    coord = [np.ascontiguousarray(verts[:, k]) for k in range(3)]
+    corner = [[x[faces[:, c]] for x in coord] for c in range(3)]  # corner[c][k]: (m,)
+    double_area = _double_areas(corner)  # |e1 x e2|, twice the face area
+    positive = double_area > 0.0
+    safe = np.where(positive, double_area, 1.0)
     # the angle at corner c faces the edge joining corners c+1 and c+2
+    w = np.concatenate([_half_cotangents(corner, c, positive, safe) for c in range(3)])
+    del corner, safe
     index = np.int32 if n < 2**31 else np.int64  # what scipy would index with anyway
     i = np.concatenate([faces[:, (c + 1) % 3] for c in range(3)]).astype(index)
     j = np.concatenate([faces[:, (c + 2) % 3] for c in range(3)]).astype(index)
-    w = 0.5 * cot.T.ravel()
-    del cot
     off = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                         shape=(n, n))
     del i, j, w
     stiffness = sp.diags(np.asarray(off.sum(axis=1)).ravel()) - off
-    area = np.bincount(faces.ravel(), weights=np.repeat(0.5 * double_area / 3.0, 3),
-                       minlength=n).astype(np.float64)
-    return stiffness.tocsr(), area
+    double_area *= 0.5
+    double_area /= 3.0  # (0.5 * |e1 x e2|) / 3, a third of the face area
+    area = np.bincount(faces.ravel(), weights=np.repeat(double_area, 3), minlength=n)
+    return stiffness.tocsr(), np.asarray(area, np.float64)
+
+
+def _double_areas(corner: list[list[F64]]) -> F64:
+    """(m,) |e1 x e2| of each face's edges from corner 0, as ``norm(cross_rows(e1, e2))``."""
+    e1 = [corner[1][k] - corner[0][k] for k in range(3)]
+    e2 = [corner[2][k] - corner[0][k] for k in range(3)]
+    out = np.zeros_like(e1[0])
+    for p, q in ((1, 2), (2, 0), (0, 1)):
+        part = e1[p] * e2[q]
+        part -= e1[q] * e2[p]
+        part *= part
+        out += part
+    return np.sqrt(out, out=out)
+
+
+def _half_cotangents(corner: list[list[F64]], c: int, positive: BoolA, safe: F64) -> F64:
+    """(m,) half the clamped cotangent of each face's angle at corner ``c`` (0 on faces
+    without area); the dot product summed as ``np.einsum("fk,fk->f")`` sums it."""
+    e1 = [corner[(c + 1) % 3][k] - corner[c][k] for k in range(3)]
+    e2 = [corner[(c + 2) % 3][k] - corner[c][k] for k in range(3)]
+    for k in range(3):
+        e1[k] *= e2[k]
+    dot = e1[0]
+    dot += e1[2]
+    dot += e1[1]
+    dot /= safe
+    dot[~positive] = 0.0
+    np.clip(dot, 0.0, None, out=dot)
+    dot *= 0.5
+    return dot
 
 
 def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_drivers: int,
@@ -270,7 +300,7 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     del ids, dist, near, visible
     stiffness, area = cotangent_stiffness(verts, faces)
     area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), TINY))
-    system = (stiffness + sp.diags(area * heat)).tocsc()
+    system = (stiffness + sp.diags(area * heat)).tocsr()
     del stiffness
     target *= (area * heat)[:, None]  # the right-hand side, in place
     rhs = target
@@ -280,9 +310,9 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     return _solve_two_level(system, rhs, verts, area, area * heat)
 
 
-def _solve_exact(system: sp.csc_matrix, rhs: F64) -> F64:
+def _solve_exact(system: sp.csr_matrix, rhs: F64) -> F64:
     """Sparse LU solve of the symmetric positive definite system, every column at once."""
-    return np.asarray(_factor(system).solve(rhs), dtype=np.float64)
+    return np.asarray(_factor(system.tocsc()).solve(rhs), dtype=np.float64)
 
 
 def _clusters(verts: F64, edges: I64, area: F64, alone: BoolA, target: int) -> I64:
@@ -303,7 +333,7 @@ def _clusters(verts: F64, edges: I64, area: F64, alone: BoolA, target: int) -> I
     return np.asarray(label, np.int64)
 
 
-def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
+def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
                      heat_mass: F64) -> F64:
     """Conjugate gradients preconditioned by a symmetric two-grid step, from the coarse
     solution, per block of columns (memory bounded; the answer overwrites ``rhs``);
@@ -319,7 +349,7 @@ def _solve_two_level(system: sp.csc_matrix, rhs: F64, verts: F64, area: F64,
     prolong = _linear_prolongation(label, verts, area, edges).astype(np.float32)
     del edges, label
     restrict = prolong.T.tocsr()
-    a32 = system.astype(np.float32).tocsr()
+    a32 = system.astype(np.float32)
     try:
         coarse = _factor((restrict @ (a32 @ prolong)).tocsc())
     except RuntimeError:  # a singular coarse matrix (degenerate clusters): solve exactly
