@@ -44,6 +44,8 @@ the root when the skeleton has no bone.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -91,7 +93,7 @@ JACOBI_OMEGA = 2.0 / 3.0  # damping of the two-grid preconditioner's Jacobi step
 PCG_RTOL = 0.25  # conjugate gradients stop at this share of each column's first residual
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
-SOLVE_ENTRIES = 4_000_000  # vertices x weight columns iterated together (memory bound)
+SOLVE_ENTRIES = 4_500_000  # vertices x weight columns iterated together (memory bound: ~180 MB)
 
 
 def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
@@ -338,9 +340,7 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
     """Conjugate gradients preconditioned by a symmetric two-grid step, from the coarse
     solution, per block of columns (memory bounded; the answer overwrites ``rhs``);
     deterministic."""
-    upper = sp.triu(system, k=1, format="coo")
-    edges = np.stack([upper.row, upper.col], axis=1).astype(np.int64)  # each edge once
-    del upper
+    edges = _upper_edges(system)
     diagonal = system.diagonal()
     label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * diagonal,
                       int(np.clip(len(verts) / COARSE_RATIO, COARSE_MIN, COARSE_MAX)))
@@ -348,12 +348,12 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
     # iteration starts from, and the sum it ends with, in double
     prolong = _linear_prolongation(label, verts, area, edges).astype(np.float32)
     del edges, label
-    restrict = prolong.T.tocsr()
     a32 = system.astype(np.float32)
     try:
-        coarse = _factor((restrict @ (a32 @ prolong)).tocsc())
+        coarse = _factor((prolong.T.tocsr() @ (a32 @ prolong)).tocsc())
     except RuntimeError:  # a singular coarse matrix (degenerate clusters): solve exactly
         return _solve_exact(system, rhs)
+    restrict = prolong.T  # a CSC view: the same sums as its CSR copy, faster
     inv_diag = (JACOBI_OMEGA / diagonal).astype(np.float32)[:, None]
 
     def residual(r: F32, z: F32) -> F32:
@@ -362,10 +362,14 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
         np.subtract(r, out, out=out)
         return np.asarray(out, dtype=np.float32)
 
+    def correct(r: F32) -> F32:
+        """The coarse-grid correction P Ac^-1 P^T r."""
+        return np.asarray(prolong @ coarse.solve(restrict @ r), dtype=np.float32)
+
     def precondition(r: F32) -> F32:
         """Jacobi, coarse correction, Jacobi."""
         z = inv_diag * r
-        z += prolong @ coarse.solve(restrict @ residual(r, z))
+        z += correct(residual(r, z))
         rest = residual(r, z)
         rest *= inv_diag
         z += rest
@@ -375,30 +379,48 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
     blocks = -(-columns // max(1, SOLVE_ENTRIES // max(len(verts), 1)))
     block = -(-columns // max(blocks, 1))  # as even as the memory bound allows
     for lo in range(0, columns, block):  # each block's answer replaces its right-hand side
-        b = np.ascontiguousarray(rhs[:, lo:lo + block])
-        x = (prolong @ coarse.solve(restrict @ b.astype(np.float32))).astype(np.float64)
-        b -= system @ x
-        r = b.astype(np.float32)
-        del b
-        z = precondition(r)
-        d = z.copy()
-        rz = np.einsum("ij,ij->j", r, z, dtype=np.float64)
-        stop = PCG_RTOL**2 * rz
-        for _ in range(PCG_MAX_STEPS):
-            q = a32 @ d
-            alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(np.float32)
-            r -= alpha * q
-            x += alpha * d
-            del q
-            z = precondition(r)
-            rz_next = np.einsum("ij,ij->j", r, z, dtype=np.float64)
-            if (rz_next <= stop).all():
-                break
-            d *= _ratio(rz_next, rz).astype(np.float32)
-            d += z
-            rz = rz_next
-        rhs[:, lo:lo + block] = x
+        _pcg(system, a32, rhs[:, lo:lo + block], correct, precondition)
     return rhs
+
+
+def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
+         correct: Callable[[F32], F32], precondition: Callable[[F32], F32]) -> None:
+    """Preconditioned conjugate gradients on the columns of ``out`` (right-hand sides,
+    overwritten by the answers), from the coarse solution, until every column's
+    preconditioned residual is PCG_RTOL of its first (at most PCG_MAX_STEPS)."""
+    b = np.ascontiguousarray(out)
+    x = correct(b.astype(np.float32)).astype(np.float64)
+    b -= system @ x
+    r = b.astype(np.float32)
+    del b
+    z = precondition(r)
+    d = z.copy()
+    rz = np.einsum("ij,ij->j", r, z, dtype=np.float64)
+    stop = PCG_RTOL**2 * rz
+    for _ in range(PCG_MAX_STEPS):
+        q = a32 @ d
+        alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(np.float32)
+        q *= alpha
+        r -= q
+        np.multiply(d, alpha, out=q)
+        x += q
+        del q
+        z = precondition(r)
+        rz_next = np.einsum("ij,ij->j", r, z, dtype=np.float64)
+        if (rz_next <= stop).all():
+            break
+        d *= _ratio(rz_next, rz).astype(np.float32)
+        d += z
+        rz = rz_next
+    out[...] = x
+
+
+def _upper_edges(system: sp.csr_matrix) -> I64:
+    """(m, 2) the (row, column) pairs above the diagonal of a sparse matrix, in row order
+    (each edge of a symmetric one once)."""
+    rows = np.repeat(np.arange(system.shape[0], dtype=system.indices.dtype), np.diff(system.indptr))
+    above = system.indices > rows
+    return np.stack([rows[above], system.indices[above]], axis=1).astype(np.int64)
 
 
 def _ratio(num: F64, den: F64) -> F64:
