@@ -31,8 +31,9 @@ cluster's value is interpolated linearly to its vertices (its own value plus its
 least-squares gradient over the linked clusters times the offset from its centre), the
 coarse matrix is the Galerkin product ``P^T M P``, factored once, and the step is Jacobi,
 coarse correction, Jacobi. The iteration (single precision, a residual in double) starts
-from the coarse solution and stops when every column's preconditioned residual has fallen
-to PCG_RTOL of its first (at most PCG_MAX_STEPS); the weights then match the exact solve's
+from the coarse solution; once every column's preconditioned residual has fallen to
+PCG_RTOL of its first it takes one step more along the new direction (no preconditioning
+after it) and stops (at most PCG_MAX_STEPS steps); the weights then match the exact solve's
 to about 0.1-0.3% of a vertex's weight on average. The coarse solution alone would be off
 by about 0.5-2%: heat is weakly screened (``A H`` is ~1e-4 of the diagonal), so a smooth
 error costs almost no energy and any coarse operator misplaces it.
@@ -90,7 +91,7 @@ COARSE_MAX = 25_000  # most clusters (their LU's fill grows faster than their co
 CELL_AREA_FACTOR = 1.3  # grid cell area per cluster, in units of surface area per cluster
 GRADIENT_RIDGE = 1e-3  # ridge of the interpolation's gradient fit, relative to its trace
 JACOBI_OMEGA = 2.0 / 3.0  # damping of the two-grid preconditioner's Jacobi steps
-PCG_RTOL = 0.25  # conjugate gradients stop at this share of each column's first residual
+PCG_RTOL = 0.35  # conjugate gradients take one last step at this share of each column's first residual
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
 SOLVE_ENTRIES = 4_500_000  # vertices x weight columns iterated together (memory bound: ~180 MB)
@@ -387,7 +388,8 @@ def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
          correct: Callable[[F32], F32], precondition: Callable[[F32], F32]) -> None:
     """Preconditioned conjugate gradients on the columns of ``out`` (right-hand sides,
     overwritten by the answers), from the coarse solution, until every column's
-    preconditioned residual is PCG_RTOL of its first (at most PCG_MAX_STEPS)."""
+    preconditioned residual is PCG_RTOL of its first, then one step more along the new
+    direction (its preconditioned residual is already made; at most PCG_MAX_STEPS)."""
     b = np.ascontiguousarray(out)
     x = correct(b.astype(np.float32)).astype(np.float64)
     b -= system @ x
@@ -397,18 +399,21 @@ def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
     d = z.copy()
     rz = np.einsum("ij,ij->j", r, z, dtype=np.float64)
     stop = PCG_RTOL**2 * rz
+    last = False
     for _ in range(PCG_MAX_STEPS):
         q = a32 @ d
         alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(np.float32)
-        q *= alpha
-        r -= q
+        if not last:  # the residual of the last step is never read
+            q *= alpha
+            r -= q
         np.multiply(d, alpha, out=q)
         x += q
         del q
+        if last:
+            break
         z = precondition(r)
         rz_next = np.einsum("ij,ij->j", r, z, dtype=np.float64)
-        if (rz_next <= stop).all():
-            break
+        last = bool((rz_next <= stop).all())
         d *= _ratio(rz_next, rz).astype(np.float32)
         d += z
         rz = rz_next
