@@ -467,16 +467,20 @@ def _linear_prolongation(label: I64, verts: F64, area: F64, edges: I64) -> sp.cs
     count = degree[label]
     rows = np.repeat(np.arange(n), count)
     slot = np.arange(len(rows)) + np.repeat(ptr[label] - (np.cumsum(count) - count), count)
-    offset = verts - centre[label]
-    coef = offset[rows, 0] * lever[slot, 0]
-    for k in (1, 2):
-        coef += offset[rows, k] * lever[slot, k]
-    del offset
+    coef = np.empty(len(rows))
+    for k in range(3):  # offset . lever, one coordinate at a time (1-D gathers)
+        part = (verts[:, k] - centre[label, k])[rows]
+        part *= np.ascontiguousarray(lever[:, k])[slot]
+        if k == 0:
+            coef = part
+        else:
+            coef += part
     # each row: the links' coefficients, then the own cluster's (rows sum to 1)
-    indptr = np.concatenate([[0], np.cumsum(count + 1)])
+    index = np.int32 if max(n, c, len(rows) + n) < 2**31 else np.int64
+    indptr = np.concatenate([[0], np.cumsum(count + 1)]).astype(index)
     own = indptr[1:] - 1
     data = np.empty(int(indptr[-1]))
-    indices = np.empty(int(indptr[-1]), dtype=np.int64)
+    indices = np.empty(int(indptr[-1]), dtype=index)
     linked = np.ones(int(indptr[-1]), dtype=bool)
     linked[own] = False
     data[linked], indices[linked] = coef, other[slot]
