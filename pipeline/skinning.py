@@ -94,6 +94,7 @@ JACOBI_OMEGA = 2.0 / 3.0  # damping of the two-grid preconditioner's Jacobi step
 PCG_RTOL = 0.35  # conjugate gradients take one last step at this share of each column's first residual
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
+RESIDUAL_COLUMNS = 8  # columns per double-precision product (temporaries under 32 MB at 200k)
 SOLVE_ENTRIES = 4_500_000  # vertices x weight columns iterated together (memory bound: ~180 MB)
 
 
@@ -390,11 +391,13 @@ def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
     overwritten by the answers), from the coarse solution, until every column's
     preconditioned residual is PCG_RTOL of its first, then one step more along the new
     direction (its preconditioned residual is already made; at most PCG_MAX_STEPS)."""
-    b = np.ascontiguousarray(out)
-    x = correct(b.astype(np.float32)).astype(np.float64)
-    b -= system @ x
-    r = b.astype(np.float32)
-    del b
+    x0 = correct(out.astype(np.float32))
+    for lo in range(0, out.shape[1], RESIDUAL_COLUMNS):  # b - M x0 in double, in place
+        out[:, lo:lo + RESIDUAL_COLUMNS] -= system @ x0[:, lo:lo + RESIDUAL_COLUMNS].astype(np.float64)
+    r = out.astype(np.float32)
+    x = out  # the answer is summed over the right-hand side, in double
+    x[...] = x0
+    del x0
     z = precondition(r)
     d = z.copy()
     rz = np.einsum("ij,ij->j", r, z, dtype=np.float64)
@@ -417,7 +420,6 @@ def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
         d *= _ratio(rz_next, rz).astype(np.float32)
         d += z
         rz = rz_next
-    out[...] = x
 
 
 def _upper_edges(system: sp.csr_matrix) -> I64:
