@@ -20,7 +20,7 @@ import networkx as nx
 import numpy as np
 
 from autoragdoll.pipeline.geometry import rigged_faces, row_norms
-from autoragdoll.pipeline.results import F64, ChordalAxis, CurveSkeleton, Mesh
+from autoragdoll.pipeline.results import F64, BoolA, ChordalAxis, CurveSkeleton, Mesh
 
 # Shares of a limb's arc length (root -> tip) where a bend may be taken as its middle joint.
 BEND_WINDOW = (0.3, 0.7)
@@ -336,6 +336,7 @@ def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> F64:
     e1 = unit(np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0]))
     e2 = np.cross(up, e1)
     flat = (verts - through) @ np.stack([e1, e2]).T  # (n, 2) horizontal offsets
+    faces = faces[_straddling(flat, faces)]  # the others' projections miss the origin
     a, b, c = flat[faces[:, 0]], flat[faces[:, 1]], flat[faces[:, 2]]
     # barycentric coordinates of the origin in each face's horizontal projection
     det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
@@ -348,6 +349,16 @@ def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> F64:
     f = faces[inside]
     return np.asarray((1.0 - u[inside] - v[inside]) * h[f[:, 0]] + u[inside] * h[f[:, 1]]
                       + v[inside] * h[f[:, 2]], np.float64)
+
+
+def _straddling(flat: F64, faces: np.ndarray) -> BoolA:
+    """(m,) faces whose corners' horizontal offsets (n, 2) do not all lie strictly on one
+    side of the origin along either axis (the only ones whose projection can hold it)."""
+    out = np.ones(len(faces), bool)
+    for k in range(2):
+        for side in (flat[:, k] > 0.0, flat[:, k] < 0.0):
+            out &= ~(side[faces[:, 0]] & side[faces[:, 1]] & side[faces[:, 2]])
+    return out
 
 
 def _thigh_radius(limb: LimbPath) -> float:
