@@ -222,8 +222,8 @@ def _heat_sources(
     # summed in order like np.add.at, over the tied candidates only (the rest add 0)
     row, col = np.nonzero(tie)
     cell = row * n_drivers + bone_driver[ids[row, col]]
-    target = np.bincount(cell, weights=share[row, col],
-                         minlength=len(ids) * n_drivers).reshape(len(ids), n_drivers)
+    summed = np.bincount(cell, weights=share[row, col], minlength=len(ids) * n_drivers)
+    target: F64 = np.asarray(summed, np.float64).reshape(len(ids), n_drivers)
     heat = np.where(seen, HEAT_C / np.maximum(np.where(seen, best, 1.0), dmin) ** 2, 0.0)
     return heat, target
 
@@ -480,7 +480,7 @@ def _linear_prolongation(label: I64, verts: F64, area: F64, edges: I64) -> sp.cs
     # each row: the links' coefficients, then the own cluster's (rows sum to 1)
     index = np.int32 if max(n, c, len(rows) + n) < 2**31 else np.int64
     indptr = np.concatenate([[0], np.cumsum(count + 1)]).astype(index)
-    own = indptr[1:] - 1
+    own = np.asarray(indptr[1:] - 1, np.intp)
     data = np.empty(int(indptr[-1]))
     indices = np.empty(int(indptr[-1]), dtype=index)
     linked = np.ones(int(indptr[-1]), dtype=bool)
