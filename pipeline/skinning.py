@@ -94,8 +94,8 @@ JACOBI_OMEGA = 2.0 / 3.0  # damping of the two-grid preconditioner's Jacobi step
 PCG_RTOL = 0.35  # conjugate gradients take one last step at this share of each column's first residual
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
-RESIDUAL_COLUMNS = 8  # columns per double-precision product (temporaries under 32 MB at 200k)
-SOLVE_ENTRIES = 4_500_000  # vertices x weight columns iterated together (memory bound: ~180 MB)
+RESIDUAL_COLUMNS = 8  # columns per double product (temporaries under glibc's 32 MB mmap threshold)
+SOLVE_ENTRIES = 4_500_000  # vertices x weight columns iterated together (~110 MB of blocks)
 
 
 def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
