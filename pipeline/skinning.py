@@ -95,7 +95,7 @@ PCG_RTOL = 0.35  # conjugate gradients take one last step at this share of each 
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
 RESIDUAL_COLUMNS = 8  # columns per double product (temporaries under glibc's 32 MB mmap threshold)
-SOLVE_ENTRIES = 4_500_000  # vertices x weight columns iterated together (~110 MB of blocks)
+SOLVE_ENTRIES = 5_500_000  # vertices x weight columns iterated together (~130 MB of blocks)
 
 
 def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions,
