@@ -30,11 +30,12 @@ up to COARSE_MAX; vertices whose heat is PIN_SHARE of their diagonal or more sta
 cluster's value is interpolated linearly to its vertices (its own value plus its
 least-squares gradient over the linked clusters times the offset from its centre), the
 coarse matrix is the Galerkin product ``P^T M P``, factored once, and the step is Jacobi,
-coarse correction, Jacobi. The iteration (single precision, a residual in double) starts
-from the coarse solution; once every column's preconditioned residual has fallen to
-PCG_RTOL of its first it takes one step more along the new direction (no preconditioning
-after it) and stops (at most PCG_MAX_STEPS steps); the weights then match the exact solve's
-to about 0.1-0.3% of a vertex's weight on average. The coarse solution alone would be off
+coarse correction, Jacobi. The iteration (single precision, or double when the diagonal
+spans more than SINGLE_RANGE, as sliver triangles' cotangents make it; a residual in
+double) starts from the coarse solution; once every column's preconditioned residual has
+fallen to PCG_RTOL of its first it takes one step more along the new direction (no
+preconditioning after it) and stops (at most PCG_MAX_STEPS steps); the weights then match
+the exact solve's to about 0.1-0.3% of a vertex's weight on average. The coarse solution alone would be off
 by about 0.5-2%: heat is weakly screened (``A H`` is ~1e-4 of the diagonal), so a smooth
 error costs almost no energy and any coarse operator misplaces it.
 
@@ -46,6 +47,7 @@ the root when the skeleton has no bone.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -74,7 +76,7 @@ from autoragdoll.pipeline.results import (
     frozen_array,
 )
 
-F32 = NDArray[np.float32]
+Work = NDArray[np.floating[Any]]  # the two-grid iteration's arrays (float32, or float64)
 
 SLOTS = 4  # columns of SkinWeights.joints / .weights
 HEAT_C = 1.0  # Pinocchio's c in H_vv = c / d^2
@@ -95,6 +97,7 @@ PCG_RTOL = 0.35  # conjugate gradients take one last step at this share of each 
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
 RESIDUAL_COLUMNS = 8  # columns per double product (temporaries under glibc's 32 MB mmap threshold)
+SINGLE_RANGE = 1e6  # a diagonal spanning more than this (slivers) is iterated in double
 SOLVE_ENTRIES = 5_500_000  # vertices x weight columns iterated together (~130 MB of blocks)
 
 
@@ -346,36 +349,38 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
     diagonal = system.diagonal()
     label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * diagonal,
                       int(np.clip(len(verts) / COARSE_RATIO, COARSE_MIN, COARSE_MAX)))
-    # the preconditioner and the iteration run in single precision; the residual the
-    # iteration starts from, and the sum it ends with, in double
-    prolong = _linear_prolongation(label, verts, area, edges).astype(np.float32)
+    # the preconditioner and the iteration run in single precision unless the diagonal
+    # spans more than SINGLE_RANGE; the residual the iteration starts from, and the sum it
+    # ends with, in double
+    work = np.float32 if diagonal.max() <= SINGLE_RANGE * diagonal.min() else np.float64
+    prolong = _linear_prolongation(label, verts, area, edges).astype(work)
     del edges, label
-    a32 = system.astype(np.float32)
+    a32 = system.astype(work)
     try:
         coarse = _factor((prolong.T.tocsr() @ (a32 @ prolong)).tocsc())
     except RuntimeError:  # a singular coarse matrix (degenerate clusters): solve exactly
         return _solve_exact(system, rhs)
     restrict = prolong.T  # a CSC view: the same sums as its CSR copy, faster
-    inv_diag = (JACOBI_OMEGA / diagonal).astype(np.float32)[:, None]
+    inv_diag = (JACOBI_OMEGA / diagonal).astype(work)[:, None]
 
-    def residual(r: F32, z: F32) -> F32:
+    def residual(r: Work, z: Work) -> Work:
         """r - M z, in a new array."""
         out = a32 @ z
         np.subtract(r, out, out=out)
-        return np.asarray(out, dtype=np.float32)
+        return np.asarray(out, dtype=work)
 
-    def correct(r: F32) -> F32:
+    def correct(r: Work) -> Work:
         """The coarse-grid correction P Ac^-1 P^T r."""
-        return np.asarray(prolong @ coarse.solve(restrict @ r), dtype=np.float32)
+        return np.asarray(prolong @ coarse.solve(restrict @ r), dtype=work)
 
-    def precondition(r: F32) -> F32:
+    def precondition(r: Work) -> Work:
         """Jacobi, coarse correction, Jacobi."""
         z = inv_diag * r
         z += correct(residual(r, z))
         rest = residual(r, z)
         rest *= inv_diag
         z += rest
-        return np.asarray(z, dtype=np.float32)
+        return np.asarray(z, dtype=work)
 
     columns = rhs.shape[1]
     blocks = -(-columns // max(1, SOLVE_ENTRIES // max(len(verts), 1)))
@@ -386,15 +391,16 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
 
 
 def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
-         correct: Callable[[F32], F32], precondition: Callable[[F32], F32]) -> None:
+         correct: Callable[[Work], Work], precondition: Callable[[Work], Work]) -> None:
     """Preconditioned conjugate gradients on the columns of ``out`` (right-hand sides,
     overwritten by the answers), from the coarse solution, until every column's
     preconditioned residual is PCG_RTOL of its first, then one step more along the new
     direction (its preconditioned residual is already made; at most PCG_MAX_STEPS)."""
-    x0 = correct(out.astype(np.float32))
+    work = a32.dtype
+    x0 = correct(out.astype(work))
     for lo in range(0, out.shape[1], RESIDUAL_COLUMNS):  # b - M x0 in double, in place
         out[:, lo:lo + RESIDUAL_COLUMNS] -= system @ x0[:, lo:lo + RESIDUAL_COLUMNS].astype(np.float64)
-    r = out.astype(np.float32)
+    r = out.astype(work)
     x = out  # the answer is summed over the right-hand side, in double
     x[...] = x0
     del x0
@@ -405,7 +411,7 @@ def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
     last = False
     for _ in range(PCG_MAX_STEPS):
         q = a32 @ d
-        alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(np.float32)
+        alpha = _ratio(rz, np.einsum("ij,ij->j", d, q, dtype=np.float64)).astype(work)
         if not last:  # the residual of the last step is never read
             q *= alpha
             r -= q
@@ -417,7 +423,7 @@ def _pcg(system: sp.csr_matrix, a32: sp.csr_matrix, out: F64,
         z = precondition(r)
         rz_next = np.einsum("ij,ij->j", r, z, dtype=np.float64)
         last = bool((rz_next <= stop).all())
-        d *= _ratio(rz_next, rz).astype(np.float32)
+        d *= _ratio(rz_next, rz).astype(work)
         d += z
         rz = rz_next
 
