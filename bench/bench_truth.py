@@ -8,7 +8,9 @@ side): CD-J2J, the symmetric chamfer distance between the two joint sets, and CD
 symmetric joint-to-bone chamfer distance; the joint-count ratio (ours / reference); and the
 named-joint error, the mean distance between our joint for a VRM humanBone and the reference
 rig's joint for it, as a share of the height (over the bones both rigs name). Reference joints
-of a skin are its bind pose: mesh node world matrix @ inverse(inverseBindMatrix).
+of a skin are its bind pose: mesh node world matrix @ inverse(inverseBindMatrix). A line per
+RigNet ``*_rig.txt`` sidecar follows: the same scores against that learned rigger's own
+prediction, which is no artist's rig.
 """
 
 from __future__ import annotations
@@ -116,6 +118,41 @@ def tgf_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return joints, bones
 
 
+def rignet_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Joints and bones of a RigNet ``*_rig.txt`` (``joints name x y z``, ``hier parent child``)."""
+    names: list[str] = []
+    joints: list[list[float]] = []
+    hier: list[tuple[str, str]] = []
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if parts[:1] == ["joints"]:
+            names.append(parts[1])
+            joints.append([float(v) for v in parts[2:5]])
+        elif parts[:1] == ["hier"]:
+            hier.append((parts[1], parts[2]))
+    index = {n: i for i, n in enumerate(names)}
+    bones = np.array([(index[a], index[b]) for a, b in hier], np.int64).reshape(-1, 2)
+    return np.array(joints), bones
+
+
+def prediction_table() -> list[dict[str, Any]]:
+    """Scores against other auto-riggers' own output where the dev set carries it (RigNet's
+    ``*_rig.txt`` sidecars: a learned rigger's prediction, not an artist's rig)."""
+    rows = []
+    for rig in sorted(MODELS.glob("*_rig.txt")):
+        path = MODELS / rig.name.replace("_rig.txt", ".obj")
+        if not path.exists():
+            continue
+        joints, bones = rignet_reference(rig)
+        res = run_pipeline(MeshSource(path.read_bytes(), "obj"), PipelineOptions())
+        v = res.mesh.vertices
+        rows.append({"model": path.name, "ref_joints": len(joints),
+                     "joints": len(res.skeleton.names),
+                     "classification": res.skeleton.classification,
+                     **rignet_scores(res.skeleton, joints, bones, float(np.ptp(v, axis=0).max()))})
+    return rows
+
+
 def _bone_distance(points: np.ndarray, joints: np.ndarray, bones: np.ndarray) -> np.ndarray:
     if len(bones) == 0:
         return np.linalg.norm(points[:, None] - joints[None], axis=2).min(axis=1)
@@ -204,6 +241,10 @@ def print_truth_table(rows: list[dict[str, Any]]) -> None:
 
 def main() -> None:
     print_truth_table(truth_table())
+    for r in prediction_table():
+        print(f"against RigNet's own prediction (not an artist's rig): {r['model']} "
+              f"{r['classification']}, {r['joints']} joints vs {r['ref_joints']}, "
+              f"CD-J2J {100 * r['cd_j2j']:.2f}%, CD-J2B {100 * r['cd_j2b']:.2f}%")
     if "--models" in sys.argv[1:]:
         return
     for name in samples.NAMES:
