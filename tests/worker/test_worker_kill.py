@@ -49,14 +49,14 @@ def serve(tmp: Path, name: str, kwargs: dict[str, Any]) -> ApiServer:
 def descendants(pid: int) -> set[int]:
     """Every live process below ``pid``."""
     out: set[int] = set()
-    todo = [pid]
-    while todo:
-        p = todo.pop()
+    pending = [pid]
+    while pending:
+        p = pending.pop()
         try:
             for task in os.listdir(f"/proc/{p}/task"):
                 with open(f"/proc/{p}/task/{task}/children") as fh:
                     kids = {int(c) for c in fh.read().split()}
-                todo += list(kids - out)
+                pending += list(kids - out)
                 out |= kids
         except FileNotFoundError:
             continue
