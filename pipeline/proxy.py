@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline import geometry
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton, SkinWeights, frozen_array
@@ -25,6 +26,7 @@ STAGE = "proxy"
 CELL_SEARCH_STEPS = 8  # at most this many cell sizes are tried (each one pass over the vertices)
 TARGET_SLACK = 0.15  # a proxy with at least (1 - TARGET_SLACK) x work_vertices is taken
 SHRINK = 0.97  # a cell size that gives too many vertices is grown past the estimate by 1/SHRINK
+ORPHAN_CANDIDATES = 8  # nearest referenced cells searched for one of a faceless cell's body
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +64,8 @@ def build(mesh: Mesh, work_vertices: int) -> Proxy:
     while count > work_vertices:  # never more than asked for
         size /= SHRINK
         cell, count = _cells(v, comp, lo, hi, size)
+    cell, count = _adopt_orphans(v, comp, np.asarray(mesh.faces, np.int64).reshape(-1, 3),
+                                 cell, count)
     return Proxy(_clustered(mesh, cell, count), cell, size)
 
 
@@ -97,6 +101,37 @@ def _cells(v: F64, comp: I64, lo: F64, hi: F64, size: float) -> tuple[I64, int]:
     _, cell = np.unique(key, return_inverse=True)
     cell = np.asarray(cell, np.int64).ravel()
     return cell, int(cell.max()) + 1 if len(cell) else 0
+
+
+def _adopt_orphans(v: F64, comp: I64, faces: I64, cell: I64, count: int) -> tuple[I64, int]:
+    """Cells that no surviving face references (all their faces collapsed) joined to the
+    nearest referenced cell of the same body, or of any body when the whole body collapsed;
+    (n,) renumbered cells and their count. A vertex with no face would have no neighbours
+    to take its weights from, and would make the heat system singular."""
+    corners = cell[faces]
+    alive = ((corners[:, 0] != corners[:, 1]) & (corners[:, 1] != corners[:, 2])
+             & (corners[:, 0] != corners[:, 2]))
+    referenced = np.zeros(count, bool)
+    referenced[corners[alive].ravel()] = True
+    if referenced.all() or not referenced.any():
+        return cell, count
+    members = np.bincount(cell, minlength=count).astype(np.float64)
+    centre = np.stack([np.bincount(cell, weights=v[:, k], minlength=count) for k in range(3)],
+                      axis=1) / np.maximum(members, 1.0)[:, None]
+    body = np.zeros(count, np.int64)
+    body[cell] = comp
+    keep = np.flatnonzero(referenced)
+    orphan = np.flatnonzero(~referenced)
+    k = min(ORPHAN_CANDIDATES, len(keep))
+    _, near = cKDTree(centre[keep]).query(centre[orphan], k=k)
+    near = keep[np.asarray(near, np.int64).reshape(len(orphan), k)]
+    same = body[near] == body[orphan][:, None]
+    pick = np.where(same.any(axis=1), near[np.arange(len(orphan)), np.argmax(same, axis=1)],
+                    near[:, 0])
+    target = np.arange(count)
+    target[orphan] = pick
+    _, renumbered = np.unique(target[cell], return_inverse=True)
+    return np.asarray(renumbered, np.int64).ravel(), len(keep)
 
 
 def _clustered(mesh: Mesh, cell: I64, count: int) -> Mesh:

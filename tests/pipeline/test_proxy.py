@@ -152,3 +152,38 @@ def test_progress_counts_the_proxys_stages_and_never_goes_back() -> None:
     totals = {t for _, _, t in calls[1:]}  # the first call precedes the proxy's decision
     assert len(totals) == 1 and max(i for _, i, _ in calls) == totals.pop() - 1
     assert all(b[1] >= a[1] for a, b in zip(calls[:-1], calls[1:], strict=True))
+
+
+def test_a_cell_whose_faces_all_collapse_joins_its_nearest_neighbour() -> None:
+    """Vertex 5 is alone in its cell and each of its faces has two corners in one other
+    cell, so no face of the proxy would reach it: it joins the nearest referenced cell
+    of its body, and every proxy vertex is a corner of a face."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [1.1, 1.1, 0], [1.2, 1.0, 0],
+                  [9, 9, 9]], float)
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4], [3, 5, 4]])
+    comp = np.zeros(len(v), np.int64)
+    cell = np.array([0, 1, 2, 3, 3, 4, 5])  # vertex 6 touches no face: its own body below
+    comp[6] = 1
+    out, count = proxy._adopt_orphans(v, comp, faces, cell, 6)
+    assert count == 4
+    assert out[5] == out[3] == out[4]  # vertex 5 joined the cell of 3 and 4, its nearest
+    assert len({out[0], out[1], out[2], out[3]}) == 4
+    assert out[6] == out[3]  # a body with no face left joins the nearest cell of any body
+    assert set(np.unique(out[faces])) == set(range(count))
+
+
+def test_a_proxy_of_a_real_scan_leaves_no_vertex_without_faces(shared_models: Path) -> None:
+    """At this size a cell of horse.ply keeps one vertex whose faces all collapse; left
+    faceless it made the heat system singular ("Factor is exactly singular")."""
+    path = shared_models / "horse.ply"
+    from autoragdoll.pipeline import mesh_io
+
+    mesh = mesh_io.load_mesh(path.read_bytes(), file_type="ply", options=PipelineOptions())
+    px = proxy.build(mesh, 19_394)
+    referenced = np.zeros(len(px.mesh.vertices), bool)
+    referenced[px.mesh.faces.ravel()] = True
+    assert referenced.all()
+    res = run_pipeline(MeshSource(path.read_bytes(), "ply"),
+                       PipelineOptions(work_vertices=19_394, physics_preview=False))
+    assert len(res.skin.weights) == len(mesh.vertices)
+    assert np.allclose(res.skin.weights.sum(axis=1), 1.0)
