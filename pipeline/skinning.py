@@ -15,7 +15,9 @@ closest point does not cross the surface), and ``p_i(v)`` the share of joint ``i
 the nearest visible bones (ties split). Vertices that see no bone get ``H = 0`` and take
 their weights from their neighbours. ``L`` has no edges between connected components, so
 each body diffuses on its own; a body none of whose vertices sees a bone (or every body,
-when ray casting is unavailable) ignores visibility and uses plain nearest-bone heat.
+when ray casting is unavailable) ignores visibility and uses plain nearest-bone heat. So
+does a vertex with no positive cotangent weight to any neighbour (no face, or only slivers
+and obtuse angles), which has no neighbours to take weights from.
 
 Visibility rays go through the run's shared :class:`~autoragdoll.pipeline.geometry.RigSurface`
 when every face is rigged (else through one over all faces: unrigged props and eyes hide
@@ -303,9 +305,10 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     report(0.45)
     component = np.asarray(mesh.component, dtype=np.int64)[kept]
     visible = _blind_components_see_all(visible, component)
+    stiffness, area = cotangent_stiffness(verts, faces)
+    visible[stiffness.diagonal() <= 0.0] = True  # no neighbour to take weights from
     heat, target = _heat_sources(dist, ids, visible, bone_driver, n_drivers, dmin)
     del ids, dist, near, visible
-    stiffness, area = cotangent_stiffness(verts, faces)
     area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), TINY))
     system = (stiffness + sp.diags(area * heat)).tocsr()
     del stiffness

@@ -241,3 +241,31 @@ def test_singular_coarse_matrix_falls_back_to_the_exact_solve(
     assert len(calls) == 2
     np.testing.assert_array_equal(fallback.joints, exact.joints)
     np.testing.assert_array_equal(fallback.weights, exact.weights)
+
+
+def test_a_vertex_with_no_neighbour_and_no_bone_in_sight_takes_the_nearest_bone() -> None:
+    """A faceless vertex of the body, just outside the chest (every bone behind the
+    surface), has neither heat nor neighbours: it uses plain nearest-bone heat instead of
+    making the system singular."""
+    sample = samples.make("humanoid")
+    mesh, skel = samples.to_mesh(sample), samples.true_skeleton(sample)
+    chest = np.asarray(skel.positions)[skel.names.index("chest")]
+    v = np.asarray(mesh.vertices)
+    k = int(np.argmin(np.linalg.norm(v - (chest + [0.0, 0.0, -1.0]), axis=1)))  # the back
+    extra = v[k] + 0.02 * np.asarray(mesh.normals)[k]
+    lone = replace(
+        mesh,
+        vertices=frozen_array(np.vstack([v, extra])),
+        normals=frozen_array(np.vstack([mesh.normals, mesh.normals[k]])),
+        component=frozen_array(np.append(mesh.component, mesh.component[k]), np.int64),
+        rig_mask=frozen_array(np.append(mesh.rig_mask, True), bool),
+    )
+    skel = replace(skel, vertex_joint=frozen_array(np.zeros(len(v) + 1), np.int64))
+    skin = skinning.run(lone, skel, options=OPTIONS)
+    w = _dense(skin, len(skel.names))
+    assert np.isfinite(w).all()
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-9)
+    a, b = (np.asarray(skel.positions)[skel.bones[:, c]] for c in (0, 1))
+    t = np.clip(np.einsum("ij,ij->i", extra - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0, 1)
+    nearest = int(skel.bones[np.argmin(np.linalg.norm(a + t[:, None] * (b - a) - extra, axis=1)), 0])
+    assert w[-1, nearest] == pytest.approx(1.0, abs=1e-9)
