@@ -38,6 +38,7 @@ HOLE_SHARE = 5e-3  # holes below this share of the outline area are filled
 DEGENERATE_SHARE = 1e-6  # outline area below this share of the squared extent is degenerate
 FACE_AREA_EPS = 1e-14  # projected faces below this share of the squared extent are edge-on
 NEAR_VERTICES = 4  # nearest vertices whose faces are tried first for a cell probe
+WIDER_VERTICES = 48  # ...then, for the probes those miss, this many (before every face)
 EXHAUSTIVE_TREE_MIN = 64  # uncovered probes above this count use an R-tree, not a scan
 ALPHA_SAMPLES = 20_000  # surface samples for the alpha shape
 GAP_CIRCLES = 4.0  # alpha-shape holes below this many alpha-circle areas are filled
@@ -137,21 +138,28 @@ def _covered(probes: NDArray[np.object_], points: F64, faces: I64, trees: _Verte
              ) -> NDArray[np.bool_]:
     """Whether each probe point lies in some projected face.
 
-    Faces around the probe's nearest vertices are tried first; probes left uncovered
-    (holes, or faces much larger than their neighbours) get an exhaustive box search.
+    Faces around the probe's NEAR_VERTICES nearest vertices are tried first, then around
+    its WIDER_VERTICES nearest for the probes those miss; probes left uncovered (holes, or
+    faces much larger than their neighbours) get an exhaustive box search. Every test is
+    exact, so the tiers change the cost, never the answer.
     """
     q = shapely.get_coordinates(probes)
-    covered = _covered_near(q, points, faces, trees)
+    covered = _covered_near(q, points, faces, trees, NEAR_VERTICES)
     rest = np.flatnonzero(~covered)
+    if len(rest):
+        covered[rest] = _covered_near(q[rest], points, faces, trees, WIDER_VERTICES)
+        rest = rest[~covered[rest]]
     if len(rest):
         covered[rest] = _covered_exhaustive(q[rest], points, faces)
     return covered
 
 
-def _covered_near(q: F64, points: F64, faces: I64, trees: _VertexTrees) -> NDArray[np.bool_]:
-    """Probe-in-face test against the faces incident to each probe's nearest vertices."""
+def _covered_near(q: F64, points: F64, faces: I64, trees: _VertexTrees, near_vertices: int
+                  ) -> NDArray[np.bool_]:
+    """Probe-in-face test against the faces incident to each probe's ``near_vertices``
+    nearest vertices."""
     used = used_vertices(faces, len(points))
-    k = min(NEAR_VERTICES, len(used))
+    k = min(near_vertices, len(used))
     _, near = trees.over(used).query(q, k=k)
     near = used[np.asarray(near).reshape(len(q), k)]
     corners = faces.ravel()
