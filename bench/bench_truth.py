@@ -1,6 +1,7 @@
 """Compare generated skeletons with reference rigs: glTF skins, elephant.tgf, procedural truth.
 
-Run: ``python -m bench.bench_truth`` (``--models`` for the glTF reference rigs only). For each
+Run: ``python -m bench.bench_truth`` (``--models`` for the glTF reference rigs only; ``--bones``
+adds a per-humanBone table of the named-joint error and its offset). For each
 model it prints, as shares of the model's height: the mean distance from each reference joint
 to our nearest bone (recall) and from each of our joints to the nearest reference bone
 (precision), plus joint counts. Then, in RigNet units (shares of the longest bounding-box
@@ -187,19 +188,36 @@ def rignet_scores(skel: Skeleton, joints: np.ndarray, bones: np.ndarray,
             "count_ratio": len(ours) / len(joints)}
 
 
+def bone_offsets(skel: Skeleton, joints: np.ndarray, names: list[str | None],
+                 truth: dict[str, str | int]) -> dict[str, np.ndarray]:
+    """humanBone -> our joint minus the reference rig's, for the bones both rigs name."""
+    ours: dict[str, str] = dict(getattr(skel, "humanoid", None) or {})
+    where = {n: i for i, n in enumerate(skel.names)}
+    out = {}
+    for bone, ref in truth.items():
+        k = ref if isinstance(ref, int) else names.index(ref)
+        if bone in ours and ours[bone] in where:
+            out[bone] = skel.positions[where[ours[bone]]] - joints[k]
+    return out
+
+
 def named_error(skel: Skeleton, joints: np.ndarray, names: list[str | None],
                 truth: dict[str, str | int], height: float) -> tuple[float | None, int]:
     """Mean humanBone joint distance over the height, and how many VRM-required bones our
     skeleton names (``skel.humanoid``, humanBone -> joint name)."""
     ours: dict[str, str] = dict(getattr(skel, "humanoid", None) or {})
     required = sum(b in ours for b in VRM_REQUIRED)
-    where = {n: i for i, n in enumerate(skel.names)}
-    errs = []
-    for bone, ref in truth.items():
-        k = ref if isinstance(ref, int) else names.index(ref)
-        if bone in ours and ours[bone] in where:
-            errs.append(float(np.linalg.norm(skel.positions[where[ours[bone]]] - joints[k])))
+    errs = [float(np.linalg.norm(d)) for d in bone_offsets(skel, joints, names, truth).values()]
     return (float(np.mean(errs)) / height if errs else None), required
+
+
+def _frame(skel: Skeleton) -> np.ndarray:
+    """(3, 3) rows up, forward, left of the character (forward and left zero without a front)."""
+    up = np.asarray(skel.up, np.float64)
+    if skel.forward is None:
+        return np.stack([up, np.zeros(3), np.zeros(3)])
+    fwd = np.asarray(skel.forward, np.float64)
+    return np.stack([up, fwd, np.cross(up, fwd)])
 
 
 def truth_table() -> list[dict[str, Any]]:
@@ -221,6 +239,9 @@ def truth_table() -> list[dict[str, Any]]:
         err, req = named_error(res.skeleton, joints, names, REFERENCE_HUMANOID.get(name, {}),
                                height)
         row["named_error"], row["vrm_required"] = err, req
+        row["bones"] = {b: _frame(res.skeleton) @ d / height for b, d in
+                        bone_offsets(res.skeleton, joints, names,
+                                     REFERENCE_HUMANOID.get(name, {})).items()}
         rows.append(row)
     return rows
 
@@ -239,8 +260,34 @@ def print_truth_table(rows: list[dict[str, Any]]) -> None:
               f"median ratio {np.median([r['count_ratio'] for r in rows]):.2f}x")
 
 
+def print_bone_table(rows: list[dict[str, Any]]) -> None:
+    """Per humanBone and model: error / H and the offset (ours - reference) / H along the
+    character's up, forward and left; left and right bones are pooled by mirroring left."""
+    models = [r for r in rows if r["bones"]]
+    roles = list(dict.fromkeys(b.removeprefix("left").removeprefix("right")
+                               for r in models for b in r["bones"]))
+    print("| bone | " + " | ".join(r["model"].removesuffix(".glb") for r in models) + " |")
+    print("|---|" + "---|" * len(models))
+    for role in roles:
+        cells = []
+        for r in models:
+            ds = [d * (np.array([1.0, 1.0, -1.0]) if b.startswith("left") else 1.0)
+                  for b, d in r["bones"].items()
+                  if b.removeprefix("left").removeprefix("right") == role]
+            if not ds:
+                cells.append("—")
+                continue
+            err = np.mean([np.linalg.norm(d) for d in ds])
+            u, f, lat = 100 * np.mean(ds, axis=0)
+            cells.append(f"{100 * err:.1f}% (u{u:+.1f} f{f:+.1f} out{-lat:+.1f})")
+        print(f"| {role} | " + " | ".join(cells) + " |")
+
+
 def main() -> None:
-    print_truth_table(truth_table())
+    rows = truth_table()
+    print_truth_table(rows)
+    if "--bones" in sys.argv[1:]:
+        print_bone_table(rows)
     for r in prediction_table():
         print(f"against RigNet's own prediction (not an artist's rig): {r['model']} "
               f"{r['classification']}, {r['joints']} joints vs {r['ref_joints']}, "
