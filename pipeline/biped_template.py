@@ -501,12 +501,10 @@ def _place_arm(arm: LimbPath, chest: F64, neck: F64, half_width: float, up: F64,
     gets the middle finger's chain: proximal where it leaves the palm (the fork, or ``PALM``
     of the way from the wrist to the tip when the fork is the thumb's at the wrist), then
     intermediate and distal at the phalanges' shares of its length (:data:`PHALANGES`)."""
-    limb = arm.after_root()
-    out = np.linalg.norm(horizontal(arm.points - chest, up), axis=1) >= half_width
-    first = int(np.argmax(out)) if out.any() else -1
-    if 0 <= first < len(arm.points) - 2:
-        limb = LimbPath(arm.points[first:], arm.radius[first:], arm.branches, arm.nodes, [0])
-    limb = _raised_root(limb, chest, neck, half_width, up)
+    coarse = _leaving(arm, chest, half_width, up, exact=False) or arm.after_root()
+    limb = _raised_root(coarse, chest, neck, half_width, up)
+    if limb is coarse:  # not held down: the exact crossing
+        limb = _leaving(arm, chest, half_width, up) or coarse
     upper = limb.points[0]
     arc = limb.arc
     length = float(arc[-1])
@@ -536,6 +534,32 @@ def _place_arm(arm: LimbPath, chest: F64, neck: F64, half_width: float, up: F64,
         out.update(MiddleProximal=finger.points[0], MiddleIntermediate=finger.at(PHALANGES[0] * f_len),
                    MiddleDistal=finger.at(PHALANGES[1] * f_len))
     return out
+
+
+def _leaving(path: LimbPath, centre: F64, reach: float, up: F64, *, exact: bool = True
+             ) -> LimbPath | None:
+    """The part of ``path`` from where it first gets ``reach`` away from ``centre``
+    horizontally: the exact crossing on the segment, so the start does not jump by a point's
+    spacing with the tessellation (``exact=False``: from the first point outside, which the
+    held-down arm's probe shares, ARM_PROBE, were measured on); None when it never does or
+    only within its last two points."""
+    off = horizontal(path.points - centre, up)
+    out = row_norms(off) >= reach
+    first = int(np.argmax(out)) if out.any() else -1
+    if not 0 <= first < len(path.points) - 2:
+        return None
+    start, r0 = path.points[first], float(path.radius[first])
+    if exact and first > 0:
+        a, d = off[first - 1], off[first] - off[first - 1]
+        # |a + t d| = reach, the root in (0, 1]: a is inside, a + d outside
+        qa, qb, qc = float(d @ d), float(a @ d), float(a @ a) - reach * reach
+        t = (-qb + np.sqrt(max(qb * qb - qa * qc, 0.0))) / qa if qa > 0 else 1.0
+        t = float(np.clip(t, 0.0, 1.0))
+        start = path.points[first - 1] + t * (path.points[first] - path.points[first - 1])
+        r0 = float(path.radius[first - 1] + t * (path.radius[first] - path.radius[first - 1]))
+    keep = slice(first + 1, None) if np.allclose(start, path.points[first]) else slice(first, None)
+    return LimbPath(np.vstack([start, path.points[keep]]),
+                    np.concatenate([[r0], path.radius[keep]]), path.branches, path.nodes, [0])
 
 
 def _raised_root(limb: LimbPath, chest: F64, neck: F64, half_width: float, up: F64) -> LimbPath:

@@ -136,6 +136,24 @@ def test_a_kink_in_a_straight_limbs_axis_is_no_bend() -> None:
     assert np.allclose(elbow, bent[10], atol=1e-9)
 
 
+def test_the_upper_arm_starts_where_the_axis_leaves_the_torso_whatever_its_spacing() -> None:
+    """The arm's root is the exact crossing of the torso's half width on the axis, so a
+    coarser or finer axis (another tessellation) moves it by nothing, not by a point's
+    spacing."""
+    from autoragdoll.pipeline.biped_template import LimbPath, _leaving
+
+    up = np.array([0.0, 1.0, 0.0])
+    for n in (7, 12, 31):
+        x = np.linspace(0.0, 0.7, n)
+        pts = np.stack([x, 1.4 + 0.05 * x, 0.02 * x], axis=1)
+        arm = _leaving(LimbPath(pts, np.full(n, 0.05), [0], [0, 1], [0, n - 1]),
+                       np.array([0.0, 1.4, 0.0]), 0.16, up)
+        assert arm is not None
+        root = arm.points[0]
+        assert np.hypot(root[0], root[2]) == pytest.approx(0.16, abs=1e-9), n
+        assert np.allclose(arm.points[-1], pts[-1])
+
+
 def _skirted() -> samples.Sample:
     """The T-posed sample in a hollow dress (waist 1.04 m, hem 0.62 m), with each leg a mesh
     piece of its own whose top (0.975 m) hides under the dress, as game models are built."""
