@@ -44,6 +44,7 @@ ANKLE_DEFAULT = 0.05  # ankle height when the foot does not widen out of the shi
 FOOT_WIDEN = 1.35  # the foot begins where the slice grows this much longer than the shin
 SHIN_SLICES = (0.12, 0.25)  # heights whose slices measure the shin's length front to back
 SLICES = 48
+SHIN_FIT = (0.2, 0.8)  # the shin's line is fitted over these shares of the way ankle -> knee
 LEG_REACH = 2.5  # vertices within this many leg radii (horizontally) belong to a foot
 TOES_MIN = 1.5  # a foot longer than this many leg radii ahead of the ankle has toes
 BALL_SHARE = 0.65  # the toe joint (ball) this far from the ankle to the toe tip
@@ -285,8 +286,30 @@ def _place_leg(leg: LimbPath, verts: F64, heights: F64, up: F64, across: F64, gr
     ankle_h = _ankle_height(foot_v, up, across, ground, height)
     ankle = point_at_height(limb, ground + ankle_h, up)
     knee = middle(limb, 0.0, _arc_at(limb, ankle), KNEE_SHARE)
+    ankle = _on_shin(limb, knee, ankle, up)
     below = foot_v[foot_v @ up <= ground + ankle_h + 1e-12] if len(foot_v) else foot_v
     return _Leg(thigh, knee, ankle, tip, below)
+
+
+def _on_shin(limb: LimbPath, knee: F64, ankle: F64, up: F64) -> F64:
+    """The ankle on the shin's line at the ankle's height: the axis at that height already
+    turns into the foot. The line is fitted to the (despiked) axis over the middle of the
+    shin (SHIN_FIT of the way from the ankle up to the knee); the ankle moves by at most the
+    axis's radius there, and stays where it is when the shin holds fewer than 3 points."""
+    lo, hi = float(ankle @ up), float(knee @ up)
+    pts = despiked(limb).points
+    h = pts @ up
+    sel = (h >= lo + SHIN_FIT[0] * (hi - lo)) & (h <= lo + SHIN_FIT[1] * (hi - lo))
+    if sel.sum() < 3 or float(np.ptp(h[sel])) <= 1e-12:
+        return ankle
+    coef = np.polyfit(h[sel], pts[sel], 1)  # (2, 3): each coordinate linear in the height
+    on = coef[0] * lo + coef[1]
+    shift = horizontal(on - ankle, up)
+    reach = float(np.interp(_arc_at(limb, ankle), limb.arc, limb.radius))
+    norm = float(np.linalg.norm(shift))
+    if norm > reach:
+        shift = shift * (reach / norm)
+    return np.asarray(ankle + shift, np.float64)
 
 
 def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, up: F64) -> float | None:
