@@ -56,7 +56,8 @@ HANGING_MIN = 0.34  # an arm whose upper part points down more than 20 degrees i
 ARM_PROBE = (0.1, 0.3)  # ...its upper part's line: through these shares of the arm
 SHOULDER_RISE = 0.3  # a held-down arm's upper arm at this share of the way chest -> neck
 SHOULDER_INSET = 0.6  # ...no nearer the spine than this many torso half widths
-LEG_PROBE = (0.1, 0.3)  # a leg's upper line: through these shares of the leg
+LEG_PROBE = (0.1, 0.3)  # a leg's upper part (its radius): these shares of the leg
+THIGH_FIT = (0.1, 0.4)  # the thigh's line is fitted to the axis over these shares of the leg
 HIP_ABOVE_CROTCH = 0.5  # hip joints this many thigh radii above the crotch
 HIP_RISE_MAX = 2.0  # a hip joint rises above the axis's leg root by at most this many thigh radii
 
@@ -393,34 +394,52 @@ def _thigh_radius(limb: LimbPath) -> float:
 
 def _raised_hip(leg: LimbPath, crotch: float | None, piece_top: F64 | None, up: F64
                 ) -> LimbPath:
-    """The hip joint sits inside the pelvis, where the axis (whose legs part at the crotch, or
-    at a skirt's hem) may have no node: HIP_ABOVE_CROTCH thigh radii below the top of a leg
-    modelled as a piece of its own, else as far above the crotch, up the thigh's line (at
-    most HIP_RISE_MAX thigh radii above the axis's leg root). A leg root already higher
-    stays. ``leg`` runs pelvis -> foot."""
+    """The hip joint sits inside the pelvis on the thigh's line (:func:`_thigh_line`), where
+    the axis (whose legs part at the crotch, or at a skirt's hem, or at a junction off the
+    thigh) may have no node: HIP_ABOVE_CROTCH thigh radii below the top of a leg modelled as
+    a piece of its own, else as far above the crotch (at most HIP_RISE_MAX thigh radii above
+    the axis's leg root); a leg root already higher keeps its height. ``leg`` runs pelvis ->
+    foot."""
     limb = leg.after_root()
     r_top = _thigh_radius(limb)
     root_h = float(limb.points[0] @ up)
     length = float(limb.arc[-1])
-    p0, p1 = limb.at(LEG_PROBE[0] * length), limb.at(LEG_PROBE[1] * length)
+    line = _thigh_line(limb)
+    if line is None or length <= 0.0:
+        return leg
+    p0, d = line
+    climb = float(d @ up)
+    if climb <= 0.3:
+        return leg
     if piece_top is not None and float(piece_top @ up) - HIP_ABOVE_CROTCH * r_top > root_h:
-        top = piece_top - HIP_ABOVE_CROTCH * r_top * up
+        top_h = float(piece_top @ up) - HIP_ABOVE_CROTCH * r_top
+    elif crotch is not None:
+        top_h = root_h + max(0.0, min(crotch + HIP_ABOVE_CROTCH * r_top - root_h,
+                                      HIP_RISE_MAX * r_top))
     else:
-        d = unit(p0 - p1)  # up the thigh
-        climb = float(d @ up)
-        if crotch is None or climb <= 0.3 or length <= 0.0:
-            return leg
-        rise = min(crotch + HIP_ABOVE_CROTCH * r_top - root_h, HIP_RISE_MAX * r_top)
-        if rise <= 0.0:
-            return leg
-        top = p0 + (root_h + rise - float(p0 @ up)) / climb * d
+        top_h = root_h
+    top = p0 + (top_h - float(p0 @ up)) / climb * d
     rest = limb.arc > LEG_PROBE[0] * length
-    joined = LimbPath(np.vstack([top, p0, limb.points[rest]]),
-                      np.concatenate([limb.radius[:1], limb.radius[:1], limb.radius[rest]]),
-                      limb.branches, limb.nodes, [0])
-    return LimbPath(np.vstack([leg.points[:1], joined.points]),
-                    np.concatenate([leg.radius[:1], joined.radius]), leg.branches, leg.nodes,
-                    [0, 1])
+    return LimbPath(np.vstack([leg.points[:1], top, limb.points[rest]]),
+                    np.concatenate([leg.radius[:1], limb.radius[:1], limb.radius[rest]]),
+                    leg.branches, leg.nodes, [0, 1])
+
+
+def _thigh_line(limb: LimbPath) -> tuple[F64, F64] | None:
+    """A point and the upward unit direction of the thigh: the least-squares line through
+    the axis points past the root within THIGH_FIT of the leg's length (the root node may be
+    a junction off the thigh); None with fewer than two such points."""
+    arc = limb.arc
+    sel = (arc >= THIGH_FIT[0] * arc[-1]) & (arc <= THIGH_FIT[1] * arc[-1])
+    sel[0] = False
+    if sel.sum() < 2:
+        return None
+    pts = limb.points[sel]
+    centre = pts.mean(axis=0)
+    d = np.linalg.svd(pts - centre, full_matrices=False)[2][0]
+    if float(d @ (limb.points[0] - limb.points[-1])) < 0:
+        d = -d
+    return np.asarray(centre, np.float64), unit(d)
 
 
 def _ankle_height(foot_v: F64, up: F64, across: F64, ground: float, height: float) -> float:
