@@ -13,7 +13,7 @@ character's forward direction comes from the toes, the knee bend and the face; i
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import networkx as nx
@@ -31,6 +31,9 @@ BEND_SPAN = 0.12  # the turn at a point is measured over this share of the limb 
 # axis, at a sleeve or a seam between parts, turns locally but not as a whole)
 BEND_CHORD_SHARE = 0.5
 KNEE_SHARE = 0.5  # thigh / (thigh + shank), 0.245 / 0.491 H (ANATOMY.md)
+# knees sit this many leg radii ahead of the leg's axis, toward the kneecap, as riggers set
+# them (the pre-bend that tells a leg's IK which way it folds)
+KNEE_FORWARD = 1.0 / 3.0
 ELBOW_SHARE = 0.56  # upper arm / (upper arm + forearm), 0.186 / 0.332 H
 WRIST_SHARE = 0.755  # (upper arm + forearm) / whole arm with hand, 0.332 / 0.44 H
 WRIST_WINDOW = (0.62, 0.88)  # where a narrowing may mark the wrist, by share of the arm
@@ -178,6 +181,7 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     legs = [_raised_hip(lg, crotch, top, up) for lg, top in zip(legs, tops, strict=True)]
     placed = [_place_leg(lg, verts, heights, up, across, ground, height, leg_r) for lg in legs]
     forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
+    placed = [replace(lg, knee=lg.knee + KNEE_FORWARD * leg_r * forward) for lg in placed]
     left = unit(np.cross(up, forward))
     order_legs = sorted(range(2), key=lambda i: -float((legs[i].points[-1]) @ left))
     order_arms = sorted(range(2), key=lambda i: -float(arms[i].points[-1] @ left))
