@@ -494,13 +494,15 @@ def _arc_at(path: LimbPath, p: F64) -> float:
 def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
     """The middle joint between arc lengths s0 and s1: the sharpest bend in BEND_WINDOW when
     it turns more than BEND_MIN_DEG and the limb turns there as a whole (BEND_CHORD_SHARE),
-    else the point at ``share`` of the way. The turn is measured on the path with
-    single-point spikes removed (a three-point median), so one stray axis point is no bend."""
+    else the point at ``share`` of the way. Turns and that share are measured on the path
+    with single-point spikes removed (a three-point median), so one stray axis point is no
+    bend and does not lengthen the way either."""
     arc = path.arc
     span = s1 - s0
     if span <= 0:
         return path.at(s0)
-    smooth = despiked(path).points
+    flat = despiked(path)
+    smooth = flat.points
 
     def at(s: float) -> F64:  # the despiked path, by the path's own arc length
         return np.array([np.interp(s, arc, smooth[:, k]) for k in range(3)])
@@ -514,7 +516,9 @@ def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
             best, best_turn = i, turn
     if best is not None:
         return np.asarray(smooth[best], np.float64)
-    return path.at(s0 + share * span)
+    index = np.arange(len(arc), dtype=np.float64)
+    t0, t1 = (float(np.interp(np.interp(s, arc, index), index, flat.arc)) for s in (s0, s1))
+    return flat.at(t0 + share * (t1 - t0))
 
 
 def _turn(a: F64, b: F64, c: F64) -> float:

@@ -104,14 +104,15 @@ def test_hip_joints_rise_from_the_crotch_into_the_pelvis() -> None:
 
 def test_one_stray_axis_point_is_no_bend() -> None:
     """A straight limb whose axis has one point knocked sideways gets its middle joint at
-    the share, not at the stray point."""
+    the share of the straight limb: not at the stray point, nor moved by the length the
+    detour adds."""
     from autoragdoll.pipeline.biped_template import LimbPath, middle
 
     pts = np.stack([np.zeros(21), np.linspace(1.0, 0.0, 21), np.zeros(21)], axis=1)
     pts[13, 0] = 0.15  # 0.65 of the way down, kicked out by 1.5 point spacings
     path = LimbPath(pts, np.full(21, 0.05), [0], [0, 1], [0, 20])
     knee = middle(path, 0.0, float(path.arc[-1]), 0.5)
-    assert np.allclose(knee, path.at(0.5 * float(path.arc[-1])))  # the share, not the stray point
+    assert np.allclose(knee, [0.0, 0.5, 0.0])  # the share of the line, not the stray point
     bent = pts.copy()
     bent[10:, 0] = 0.6 * (bent[10, 1] - bent[10:, 1])  # a real knee bend, 31 degrees
     bent_knee = middle(LimbPath(bent, np.full(21, 0.05), [0], [0, 1], [0, 20]), 0.0,
