@@ -44,6 +44,10 @@ UP_PENALTY = 0.02  # relative area given up by a top view, to prefer upright vie
 # up to 10% of the area for an upright view within 35 degrees.
 UPRIGHT_SNAP_ANGLE = np.deg2rad(35.0)  # try snapping to exactly upright / top within this
 SNAP_TOLERANCE = 0.10  # accept a snapped view losing at most this share of area
+SQUARE_ANGLE = np.deg2rad(15.0)  # an upright view this near a principal direction turns onto it...
+SQUARE_TOLERANCE = 0.03  # ...if it loses at most this share of the area
+SQUARE_SAME_COS = np.cos(np.deg2rad(0.1))  # ...and is not already on it
+SQUARE_DISTINCT = 0.8  # horizontal spreads nearer than this ratio give no principal direction
 TOP_VIEW_COS = np.cos(np.deg2rad(45.0))  # |d.up| above this: seen from above
 SKEW_MIN = 0.05  # standardised third moment below this: no preferred side
 PARALLEL_EPS = 1e-9
@@ -72,7 +76,7 @@ def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
     grid = _Raster(pts, GRID_CELLS, frame)
     pca_area = float(grid.areas(pca_dir[None])[0])
     if options.view_search:
-        d, area, tried = _search(grid, pca_axes, up, frame, pca_area)
+        d, area, tried = _search(grid, pca_axes, up, frame, pca_area, pts)
     else:
         d, area, tried = pca_dir, pca_area, 1
     basis = _basis(_orient(d, up, pts), up, pts)
@@ -335,11 +339,12 @@ def _plane_axes(dirs: F64, frame: F64) -> tuple[F64, F64]:
 
 
 def _search(grid: _Raster, pca_axes: F64, up: F64, frame: F64,
-            pca_area: float) -> tuple[F64, float, int]:
+            pca_area: float, pts: F64) -> tuple[F64, float, int]:
     """Best direction, its area and the number of directions evaluated.
 
     The PCA guess stands unless the search beats its score by SEARCH_GAIN_MIN (the
-    estimator's noise); the winner is then snapped to an exactly upright or top view.
+    estimator's noise); the winner is then snapped to an exactly upright or top view, and
+    an upright one squared up with the figure (:func:`_square_up`).
     """
     cands = np.vstack([_fibonacci_hemisphere(HEMISPHERE_CANDIDATES) @ frame, pca_axes])
     areas = grid.subset(COARSE_SHARE, COARSE_CELLS).areas(cands)
@@ -359,7 +364,8 @@ def _search(grid: _Raster, pca_axes: F64, up: F64, frame: F64,
     )[0]:
         best, best_area = pca_dir, pca_area
     best, best_area, extra = _snap(grid, best, best_area, up)
-    return best, best_area, tried + extra
+    best, best_area, square = _square_up(grid, best, best_area, up, pts)
+    return best, best_area, tried + extra + square
 
 
 def _score(areas: F64, dirs: F64, up: F64) -> F64:
@@ -380,6 +386,39 @@ def _snap(grid: _Raster, d: F64, area: float, up: F64) -> tuple[F64, float, int]
     snapped = float(grid.areas(target[None])[0])
     if snapped >= (1.0 - SNAP_TOLERANCE) * area:
         return target, snapped, 1
+    return d, area, 1
+
+
+def _square_up(grid: _Raster, d: F64, area: float, up: F64, pts: F64) -> tuple[F64, float, int]:
+    """An upright view within SQUARE_ANGLE of a horizontal principal direction of the
+    surface (a figure's front or side) turned onto it, if it loses at most SQUARE_TOLERANCE
+    of the area; the direction, its area and the directions evaluated (0 or 1).
+
+    Near-tied areas let the search settle anywhere in a flat basin: a bilateral figure's
+    two mirrored best views lie a few degrees either side of its front, and which one wins
+    changes with the tessellation. The principal directions do not. Only figures that
+    stand on two or more feet are squared up; a footprint with two near-equal horizontal
+    spreads (SQUARE_DISTINCT) has no such direction and is left be.
+    """
+    if abs(float(d @ up)) > PARALLEL_EPS:
+        return d, area, 0
+    flat = pts - np.outer(pts @ up, up)
+    flat = flat - flat.mean(axis=0)
+    vals, vecs = np.linalg.eigh(flat.T @ flat)
+    horizontal = [k for k in range(3) if abs(float(vecs[:, k] @ up)) < 0.5]
+    if len(horizontal) < 2 or vals[horizontal[0]] > SQUARE_DISTINCT * vals[horizontal[-1]]:
+        return d, area, 0
+    axes = [_unit(vecs[:, k] - float(vecs[:, k] @ up) * up) for k in (horizontal[0], horizontal[-1])]
+    if _feet(flat @ np.stack(axes).T, pts @ up) < 2:  # a cup, a teapot, a bust: no figure
+        return d, area, 0
+    target = max(axes, key=lambda a: abs(float(a @ d)))
+    c = float(target @ d)
+    if abs(c) < np.cos(SQUARE_ANGLE) or abs(c) > SQUARE_SAME_COS:
+        return d, area, 0
+    target = target * np.sign(c)
+    squared = float(grid.areas(target[None])[0])
+    if squared >= (1.0 - SQUARE_TOLERANCE) * area:
+        return target, squared, 1
     return d, area, 1
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -199,3 +200,68 @@ def test_a_long_body_seen_a_few_degrees_off_its_side_gets_the_side_view(turn_deg
                    component=frozen_array(np.zeros(len(bv), np.int64)),
                    rig_mask=frozen_array(np.ones(len(bv), bool)), up=frozen_array(Y))
     assert projection.side_view(on_base, seen(6.0, on_base), options=PipelineOptions()) is None
+
+
+def _raster(mesh: Mesh) -> tuple[projection._Raster, np.ndarray]:
+    verts, faces = projection.rigged_faces(mesh)
+    tri = verts[faces]
+    centres, weights = projection._centres(tri)
+    pts = projection._surface_samples(tri, weights, projection._diameter(centres),
+                                      np.random.default_rng(OPTS.seed))
+    frame = projection._mesh_frame(projection._pca(centres, weights)[1], np.asarray(mesh.up), pts)
+    return projection._Raster(pts, projection.GRID_CELLS, frame), pts
+
+
+@pytest.mark.parametrize("turn_deg", [-12.0, -4.0, 4.0, 12.0])
+def test_an_upright_view_a_few_degrees_off_a_figures_front_is_squared_up(turn_deg: float) -> None:
+    """The T-posed sample stands on two feet with its arms across: an upright view turned
+    up to SQUARE_ANGLE off its front is turned onto the front, from either side; one turned
+    30 degrees, or tilted off upright, is left as it is."""
+    mesh = _mesh("humanoid")
+    grid, pts = _raster(mesh)
+    up = np.asarray(mesh.up, np.float64)
+
+    def turned(deg: float) -> np.ndarray:
+        return Rotation.from_rotvec(np.deg2rad(deg) * up).as_matrix() @ Z
+
+    def square(d: np.ndarray) -> tuple[np.ndarray, float, int]:
+        return projection._square_up(grid, d, float(grid.areas(d[None])[0]), up, pts)
+
+    d, _, tried = square(turned(turn_deg))
+    assert tried == 1 and abs(float(d @ Z)) > _cos_deg(0.5)
+    assert np.allclose(square(turned(30.0))[0], turned(30.0))
+    tilted = projection._unit(turned(turn_deg) + 0.2 * up)
+    assert np.allclose(square(tilted)[0], tilted)
+
+
+def test_a_cup_on_one_base_is_not_squared_up() -> None:
+    cup = trimesh.creation.cylinder(radius=0.4, height=1.0, sections=48)
+    cup.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, X))  # axis along Y
+    handle = trimesh.creation.box(extents=(0.5, 0.3, 0.1))
+    handle.apply_translation((0.55, 0.0, 0.0))
+    body = trimesh.util.concatenate([cup, handle])
+    v = np.asarray(body.vertices)
+    mesh = Mesh(vertices=frozen_array(v), faces=frozen_array(body.faces, np.int64),
+                normals=frozen_array(np.zeros_like(v)), uv=None, color=None,
+                component=frozen_array(np.zeros(len(v), np.int64)),
+                rig_mask=frozen_array(np.ones(len(v), bool)), up=frozen_array(Y))
+    grid, pts = _raster(mesh)
+    d = Rotation.from_rotvec(np.deg2rad(5.0) * Y).as_matrix() @ Z
+    out, _, tried = projection._square_up(grid, d, float(grid.areas(d[None])[0]), Y, pts)
+    assert out is d and tried == 0
+
+
+@pytest.mark.parametrize("name", ["armadillo.obj", "sinbad.glb"])
+def test_a_real_figure_gets_one_view_whatever_its_tessellation(name: str,
+                                                               shared_models: Path) -> None:
+    """Each triangle split in four (the same surface): the mirrored near-best views either
+    side of the front used to flip with it (armadillo 12 degrees, sinbad 13)."""
+    from autoragdoll.pipeline import mesh_io
+
+    path = shared_models / name
+    coarse = mesh_io.load_mesh(path.read_bytes(), file_type=path.suffix[1:], options=OPTS)
+    fine_tm = trimesh.Trimesh(np.asarray(coarse.vertices), np.asarray(coarse.faces),
+                              process=False).subdivide()
+    fine = mesh_io.load_mesh(fine_tm.export(file_type="glb"), file_type="glb", options=OPTS)
+    a, b = (projection.run(m, options=OPTS).basis[2] for m in (coarse, fine))
+    assert abs(float(a @ b)) > _cos_deg(1.0)
