@@ -10,6 +10,10 @@ peak RSS, microseconds per vertex, the time trimesh takes just to load the same 
 the ratio of the two (the figure that holds across machines). With ``--cpu`` every time is
 the process's CPU seconds instead of wall seconds (for a machine shared with other work).
 
+With ``--model PATH`` the meshes are a real one (any format trimesh reads) and its midpoint
+subdivisions (each triangle split in four: the same surface, four times the vertices), the
+one nearest each size; a row's ``verts`` says what it got.
+
 ``embree`` is the default install's fast path; ``fallback`` runs the same child with
 ``embreex`` hidden (its import fails), so the numpy grid backend is what really runs.
 """
@@ -49,6 +53,27 @@ def _make_mesh(target: int, figure: str, folder: Path) -> tuple[Path, int]:
     path = folder / f"{figure}_{target}.glb"
     path.write_bytes(best[2].export(file_type="glb"))  # type: ignore[attr-defined]
     return path, best[0]
+
+
+def _subdivided(model: Path, target: int, folder: Path) -> tuple[Path, int]:
+    """A GLB of ``model`` subdivided the number of times that brings it nearest ``target``
+    vertices (within the default ``max_vertices``)."""
+    import trimesh
+
+    from autoragdoll.pipeline.options import PipelineOptions
+
+    limit = PipelineOptions().max_vertices
+    tm = trimesh.load(model, force="mesh")
+    best = tm
+    while len(tm.vertices) < target:
+        tm = tm.subdivide()
+        if len(tm.vertices) > limit:
+            break
+        if abs(len(tm.vertices) - target) < abs(len(best.vertices) - target):
+            best = tm
+    path = folder / f"{model.stem}_{target}.glb"
+    path.write_bytes(best.export(file_type="glb"))  # type: ignore[arg-type]
+    return path, len(best.vertices)
 
 
 def _child(path: str, backend: str, cpu: bool, preview: bool = True) -> None:
@@ -115,6 +140,7 @@ def main() -> None:
                     help="comma-separated target vertex counts")
     ap.add_argument("--backends", default=",".join(BACKENDS), help="embree,fallback")
     ap.add_argument("--figure", default="humanoid")
+    ap.add_argument("--model", type=Path, help="a real mesh and its subdivisions instead")
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
     ap.add_argument("--cpu", action="store_true",
                     help="time stages in process CPU seconds (a machine shared with other work)")
@@ -139,7 +165,8 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in (int(s) for s in args.sizes.split(",")):
-            path, _ = _make_mesh(size, args.figure, Path(tmp))
+            path, _ = (_subdivided(args.model, size, Path(tmp)) if args.model
+                       else _make_mesh(size, args.figure, Path(tmp)))
             for backend in args.backends.split(","):
                 row = _run_child(path, backend, args.cpu, preview=not args.no_preview)
                 st: dict[str, float] = row["stages"]  # type: ignore[assignment]
