@@ -492,9 +492,12 @@ def _arc_at(path: LimbPath, p: F64) -> float:
 
 
 def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
-    """The middle joint between arc lengths s0 and s1: the sharpest bend in BEND_WINDOW when
-    it turns more than BEND_MIN_DEG and the limb turns there as a whole (BEND_CHORD_SHARE),
-    else the point at ``share`` of the way. Turns and that share are measured on the path
+    """The middle joint between arc lengths s0 and s1. A limb is bent when some point of
+    BEND_WINDOW turns more than BEND_MIN_DEG and the limb turns there as a whole
+    (BEND_CHORD_SHARE); its joint is then the bend's apex, the window's point farthest from
+    the chord s0 -> s1 (one smooth hump, so the pick does not hop between the local turn
+    maxima of a gently curved limb as its tessellation changes). A straight limb's joint is
+    the point at ``share`` of the way. Turns and that share are measured on the path
     with single-point spikes removed (a three-point median), so one stray axis point is no
     bend and does not lengthen the way either."""
     arc = path.arc
@@ -508,17 +511,27 @@ def middle(path: LimbPath, s0: float, s1: float, share: float) -> F64:
         return np.array([np.interp(s, arc, smooth[:, k]) for k in range(3)])
 
     win = np.flatnonzero((arc >= s0 + BEND_WINDOW[0] * span) & (arc <= s0 + BEND_WINDOW[1] * span))
-    best, best_turn = None, np.deg2rad(BEND_MIN_DEG)
     start, end, whole = at(s0), at(s1), np.deg2rad(BEND_CHORD_SHARE * BEND_MIN_DEG)
-    for i in win:
-        turn = _turn(at(arc[i] - BEND_SPAN * span), smooth[i], at(arc[i] + BEND_SPAN * span))
-        if turn > best_turn and _turn(start, smooth[i], end) > whole:
-            best, best_turn = i, turn
-    if best is not None:
-        return np.asarray(smooth[best], np.float64)
+    bent = any(
+        _turn(at(arc[i] - BEND_SPAN * span), smooth[i], at(arc[i] + BEND_SPAN * span))
+        > np.deg2rad(BEND_MIN_DEG) and _turn(start, smooth[i], end) > whole for i in win)
+    if bent:  # the apex: the window's point farthest from the chord
+        return np.asarray(smooth[win[int(np.argmax(_chord_distance(smooth[win], start, end)))]],
+                          np.float64)
     index = np.arange(len(arc), dtype=np.float64)
     t0, t1 = (float(np.interp(np.interp(s, arc, index), index, flat.arc)) for s in (s0, s1))
     return flat.at(t0 + share * (t1 - t0))
+
+
+def _chord_distance(points: F64, a: F64, b: F64) -> F64:
+    """(k,) distance of each point from the line through a and b (from a when they meet)."""
+    axis = b - a
+    length = float(np.linalg.norm(axis))
+    rel = points - a
+    if length < 1e-12:
+        return np.asarray(np.linalg.norm(rel, axis=1), np.float64)
+    axis = axis / length
+    return np.asarray(np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1), np.float64)
 
 
 def _turn(a: F64, b: F64, c: F64) -> float:

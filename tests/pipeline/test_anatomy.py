@@ -102,6 +102,28 @@ def test_hip_joints_rise_from_the_crotch_into_the_pelvis() -> None:
     assert _joint(res, "hips")[1] >= _joint(res, "leftUpperLeg")[1] - 1e-9
 
 
+@pytest.mark.parametrize("points", [15, 22, 37, 51])
+def test_a_bent_limb_bends_at_its_apex_whatever_its_sampling(points: int) -> None:
+    """A knee whose turn tightens toward the shin (70 degrees over the middle 40% of the
+    limb, the turn rate growing along it): the sharpest local turn lies low, near the
+    shin, and its pick moves with the axis's sampling; the joint is the bend's apex, the
+    point farthest from the hip-ankle chord, within half a point spacing at every sampling."""
+    from autoragdoll.pipeline.biped_template import LimbPath, middle
+
+    s = np.linspace(0.0, 1.0, 4001)
+    phi = np.deg2rad(70.0) * np.clip((s - 0.3) / 0.4, 0.0, 1.0) ** 2
+    step = np.stack([np.sin(phi), -np.cos(phi), np.zeros_like(s)], axis=1)
+    dense = np.concatenate([[np.zeros(3)],
+                            np.cumsum(0.5 * (step[1:] + step[:-1]) * np.diff(s)[:, None], axis=0)])
+    chord = (dense[-1] - dense[0]) / np.linalg.norm(dense[-1] - dense[0])
+    off = dense - dense[0]
+    apex = dense[np.argmax(np.linalg.norm(off - np.outer(off @ chord, chord), axis=1))]
+    pts = dense[np.linspace(0, len(s) - 1, points).round().astype(int)]
+    path = LimbPath(pts, np.full(points, 0.05), [0], [0, 1], [0, points - 1])
+    joint = middle(path, 0.0, float(path.arc[-1]), 0.5)
+    assert np.linalg.norm(joint - apex) <= 0.5 * float(path.arc[-1]) / (points - 1)
+
+
 def test_one_stray_axis_point_is_no_bend() -> None:
     """A straight limb whose axis has one point knocked sideways gets its middle joint at
     the share of the straight limb: not at the stray point, nor moved by the length the
