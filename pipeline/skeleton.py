@@ -722,9 +722,12 @@ def _renumber(vj: I64, remap: dict[int, int]) -> I64:
 
 
 def _pull_inside(surface: RigSurface, positions: F64, axis_points: F64) -> F64:
-    """Move joints that lie outside a closed surface to the middle of the body beneath
-    their nearest surface point (a smoothed axis can cut a corner of a thin limb); a joint
-    still outside (a concave spot) goes to the nearest inside point of the curve skeleton."""
+    """Move joints that lie outside a closed surface inside: to the middle of the body
+    beneath their nearest surface point (a smoothed axis can cut a corner of a thin limb),
+    or to the nearest inside point of the curve skeleton when that is nearer, or when the
+    middle is outside too (a concave spot). A chain's end joint just past a limb's cap has
+    the whole limb beneath the cap: its nearest inside axis point is at the cap, the
+    middle of the limb is not."""
     rig = surface.mesh
     if surface.empty:
         return positions
@@ -739,11 +742,13 @@ def _pull_inside(surface: RigSurface, positions: F64, axis_points: F64) -> F64:
     ray, loc = surface.first_hits(origins, inward)
     mid = closest + 0.5 * PULL_DEPTH * eps * inward
     mid[ray] = 0.5 * (closest[ray] + loc)
+    inside = axis_points[surface.contains(axis_points)]
+    if len(inside):
+        moved = positions[out]
+        d = np.linalg.norm(moved[:, None] - inside[None], axis=2)
+        near = np.argmin(d, axis=1)
+        axis_nearer = (d[np.arange(len(moved)), near] < np.linalg.norm(mid - moved, axis=1)) | \
+            ~surface.contains(mid)
+        mid[axis_nearer] = inside[near[axis_nearer]]
     fixed[np.flatnonzero(out)] = mid
-    still = np.flatnonzero(out)[~surface.contains(mid)]
-    if len(still):
-        inside = axis_points[surface.contains(axis_points)]
-        if len(inside):
-            d = np.linalg.norm(fixed[still][:, None] - inside[None], axis=2)
-            fixed[still] = inside[np.argmin(d, axis=1)]
     return fixed

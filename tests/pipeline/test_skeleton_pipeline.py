@@ -228,3 +228,25 @@ def test_flat_ended_cylinder_is_a_straight_chain_with_its_joint_in_the_middle() 
     assert pos[res.skeleton.root, 1] == heights[0]
     short = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions()).skeleton
     np.testing.assert_allclose(short.positions, pos[:2])
+
+
+def test_an_end_joint_past_a_limbs_cap_moves_in_to_the_cap_not_the_limbs_middle() -> None:
+    """A standing cylinder (1 m, radius 5 cm) whose axis ends 1 mm past its bottom cap:
+    the body beneath the nearest surface point (the cap) is the whole cylinder, so its
+    middle would move the end joint half a metre up; the nearest inside axis point is at
+    the cap. A joint just outside the side wall still goes to the middle of the wall's
+    chord (the limb's centre line), which is nearer than any axis point there."""
+    from autoragdoll.pipeline import mesh_io
+    from autoragdoll.pipeline.geometry import RigSurface
+    from autoragdoll.pipeline.skeleton import _pull_inside
+
+    tube = trimesh.creation.cylinder(radius=0.05, height=1.0, sections=24)
+    tube.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    mesh = mesh_io.load_mesh(tube.export(file_type="glb"), file_type="glb",
+                             options=PipelineOptions())
+    axis = np.stack([np.zeros(41), np.linspace(-0.49, 0.49, 41), np.zeros(41)], axis=1)
+    joints = np.array([[0.0, -0.501, 0.0], [0.0, 0.0, 0.0], [0.051, 0.307, 0.0]])
+    fixed = _pull_inside(RigSurface.build(mesh), joints, axis)
+    assert np.allclose(fixed[0], axis[0])  # the axis's last point inside, at the cap
+    assert np.allclose(fixed[1], joints[1])  # inside: untouched
+    assert np.hypot(fixed[2, 0], fixed[2, 2]) < 0.01 and abs(fixed[2, 1] - 0.307) < 2e-3
