@@ -19,6 +19,7 @@ from autoragdoll.pipeline.ragdoll.shapes import (
     EPS,
     Shape,
     clear_of,
+    cross3,
     inside,
     quantile,
     quantiles,
@@ -215,7 +216,7 @@ def _frame(y: F64, centred: F64) -> F64:
         x = x - (x @ y) * y
     x /= vector_norm(x)
     x = x if x[int(np.argmax(np.abs(x)))] > 0 else -x
-    return np.stack([x, y, np.cross(x, y)], axis=1)
+    return np.stack([x, y, cross3(x, y)], axis=1)
 
 
 def _pca_y(centred: F64, toward: F64) -> F64:

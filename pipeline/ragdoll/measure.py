@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.ragdoll.shapes import inside, shape_of, vector_norm
+from autoragdoll.pipeline.ragdoll.shapes import cross3, inside, shape_of, vector_norm
 from autoragdoll.pipeline.results import F64, Body, Mesh, Ragdoll
 
 # Coverage counts a vertex inside a body grown (scaled about its centre) by this share.
@@ -102,5 +102,5 @@ def swing_axes(child_axes: F64, twist: F64) -> tuple[F64, F64]:
         n = vector_norm(v)
         if n > MIN_SWING_NORM:
             s1 = v / n
-            return s1, np.cross(twist, s1)
+            return s1, cross3(twist, s1)
     raise DegenerateSkeleton("no swing axis normal to a twist axis", stage="ragdoll")

@@ -20,8 +20,8 @@ from autoragdoll.pipeline.ragdoll.fit import (
     overlap,
 )
 from autoragdoll.pipeline.ragdoll.measure import COVERAGE_GROW
-from autoragdoll.pipeline.ragdoll.shapes import EPS, vector_norm
-from autoragdoll.pipeline.results import F64, LoopConstraint, Mesh, frozen_array
+from autoragdoll.pipeline.ragdoll.shapes import EPS, vector_norm, within_ball, within_level
+from autoragdoll.pipeline.results import F64, I64, LoopConstraint, Mesh, frozen_array
 
 # Adjacent bodies may overlap near the joint (their collisions are off), but at most this share
 # of the smaller one (a body more inside its neighbour than ADJACENT_SWALLOW is merged).
@@ -37,6 +37,9 @@ WELD_UNCOVERED_SHARE = 0.01
 MAX_WELDS = 4
 # Vertices whose coverage the separation step protects (larger meshes are subsampled).
 MAX_COVER_POINTS = 6000
+# A cut's candidate cover points lie within a ball grown by this share beyond every trial
+# body's grown reach (far above the rounding of the distances; see _near_cover).
+NEAR_SLACK = 1e-6
 
 
 def separate_or_weld(fitted: list[Fit], edges: set[tuple[int, int]], cover: F64,
@@ -183,14 +186,23 @@ def _shrink_pair(fits: list[Fit], a: int, b: int, cover: F64, held: NDArray[np.b
     point; it is kept current. Returns False when neither body can shrink any more.
     """
     options = []
+    total = held.sum(axis=0)
+    grown = 1.0 + COVERAGE_GROW
     for i, j in ((a, b), (b, a)):
-        others = held.sum(axis=0) - held[i]
+        alone = held[i] & (total - held[i] == 0)  # the points only body i holds
+        trials = []
         for mode in CUT_MODES:
             trial = fits[i].copy()
-            if not _cut(trial, fits[j].centre - fits[i].centre, mode):
-                continue
-            now = trial.level(cover) <= 1.0 + COVERAGE_GROW
-            lost = int(np.count_nonzero(held[i] & ~now & (others == 0)))
+            if _cut(trial, fits[j].centre - fits[i].centre, mode):
+                trials.append(trial)
+        if not trials:
+            continue
+        near = _near_cover(fits[i].centre, trials, cover, grown)
+        for trial in trials:
+            now = np.zeros(len(cover), bool)
+            now[near] = within_level(trial.shape, trial.size, trial.centre, trial.axes,
+                                     cover[near], grown)
+            lost = int(np.count_nonzero(alone & ~now))
             options.append((lost, fits[i].volume(), i, trial, now))
     if not options:
         return False
@@ -198,6 +210,17 @@ def _shrink_pair(fits: list[Fit], a: int, b: int, cover: F64, held: NDArray[np.b
     fits[i] = trial
     held[i] = now
     return True
+
+
+def _near_cover(centre: F64, trials: list[Fit], cover: F64, grown: float) -> I64:
+    """Indices of the cover points within a ball about ``centre`` holding every trial body
+    grown to level ``grown`` (at least two when there are two: see
+    :func:`shapes.within_level`)."""
+    radius = max(vector_norm(t.centre - centre) + t.reach() * grown for t in trials)
+    near = within_ball(cover - centre, radius * (1.0 + NEAR_SLACK))
+    if len(near) == 1 and len(cover) > 1:
+        near = np.array([near[0], 1 - min(int(near[0]), 1)])
+    return near
 
 
 def _cut(f: Fit, toward: F64, mode: str = "mixed") -> bool:

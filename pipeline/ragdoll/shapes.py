@@ -56,6 +56,13 @@ def vector_norm(v: F64) -> float:
     return math.sqrt(float(flat.dot(flat)))
 
 
+def cross3(a: F64, b: F64) -> F64:
+    """np.cross of two 3-vectors, the same products and differences, without its overhead."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def quantiles(x: F64, qs: tuple[float, ...]) -> list[float]:
     """np.quantile(x, q) for each q of a 1-D float array (numpy's default linear method):
     the same numbers by the same arithmetic, without its overhead (about 0.1 ms a call)."""
@@ -300,7 +307,7 @@ class Capsule(Shape):
         side = rho / r
         if h <= EPS:
             return np.asarray(np.sqrt(rho**2 + a**2) / r, np.float64)
-        capped = np.flatnonzero(side * h < a)  # the rest lie beside the cylinder
+        capped = (side * h < a).nonzero()[0]  # the rest lie beside the cylinder
         if len(capped) == 0:
             return side
         ac, rc = a[capped], rho[capped]
@@ -341,7 +348,7 @@ class Capsule(Shape):
     def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
         ball, part, radii, heights = draws
         r, h = float(size[0]), float(size[1])
-        in_cyl = np.flatnonzero(part < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r))
+        in_cyl = (part < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r)).nonzero()[0]
         radial = np.sqrt(radii[in_cyl]) * r
         y = (heights[in_cyl] * 2.0 - 1.0) * h
         pts = ball * r
@@ -407,10 +414,25 @@ def inside(shape: Shape, size: F64, centre: F64, axes: F64, world: F64) -> NDArr
     centre and axes (columns: local X, Y, Z); levels are computed only for the points
     within its reach, the others lying outside."""
     d = world - centre
-    near = _within(d, shape.reach(size))
+    near = within_ball(d, shape.reach(size))
     out = np.zeros(len(d), bool)
     if len(near):
         out[near] = shape.level(size, d[near] @ axes) <= 1.0
+    return out
+
+
+def within_level(shape: Shape, size: F64, centre: F64, axes: F64, world: F64,
+                 grown: float) -> NDArray[np.bool_]:
+    """Whether each world point (n, 3) has level <= ``grown``, the verdicts of levels of all
+    n points at once: levels are computed only for the points within the grown reach, never
+    for one row of several alone (a one-row product is a vector product, its own rounding)."""
+    d = world - centre
+    near = within_ball(d, shape.reach(size) * grown)
+    out = np.zeros(len(d), bool)
+    if len(near) == 1 and len(d) > 1:
+        near = np.array([near[0], 1 - min(int(near[0]), 1)])  # with a second point
+    if len(near):
+        out[near] = shape.level(size, d[near] @ axes) <= grown
     return out
 
 
@@ -419,16 +441,16 @@ def clear_of(shape: Shape, size: F64, centre: F64, axes: F64, world: F64, grown:
     (level > grown, as ``level(...).min() > grown`` says); levels are computed only for the
     points within the grown reach."""
     d = world - centre
-    near = _within(d, shape.reach(size) * grown)
+    near = within_ball(d, shape.reach(size) * grown)
     return bool(np.all(shape.level(size, d[near] @ axes) > grown)) if len(near) else True
 
 
-def _within(d: F64, reach: float) -> I64:
+def within_ball(d: F64, reach: float) -> I64:
     """Indices of the offsets d (n, 3) not farther than ``reach`` (grown by REACH_SLACK);
     a NaN offset counts as within."""
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     r = reach * (1.0 + REACH_SLACK)
-    return np.flatnonzero(~(x * x + y * y + z * z > r * r))
+    return np.asarray((~(x * x + y * y + z * z > r * r)).nonzero()[0], np.int64)
 
 
 SPHERES = Sphere()
