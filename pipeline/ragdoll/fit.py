@@ -25,6 +25,7 @@ from autoragdoll.pipeline.ragdoll.shapes import (
     quantiles,
     row_norms,
     vector_norm,
+    within_ball,
 )
 from autoragdoll.pipeline.results import F64, I64, Mesh, Skeleton
 
@@ -361,3 +362,25 @@ def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:
     pts = small.sample_inside(OVERLAP_SAMPLES // 4, rng)
     return int(np.count_nonzero(big.inside(pts))) / len(pts)
 
+
+
+def overlaps(pairs: list[tuple[Fit, Fit]], rng: np.random.Generator) -> list[float]:
+    """:func:`overlap` of each pair in turn, the same draws and numbers; the bodies' samples
+    drawn, placed and tested for all pairs at once when every body has one shape."""
+    if len({f.shape.kind for pair in pairs for f in pair}) != 1:
+        return [overlap(a, b, rng) for a, b in pairs]
+    n = OVERLAP_SAMPLES // 4
+    order = [(a, b) if a.volume() <= b.volume() else (b, a) for a, b in pairs]
+    shape = order[0][0].shape
+    local = shape.place_many(np.array([small.size for small, _ in order]), n,
+                             shape.draws_many(len(order), n, rng))
+    near_local, counts = [], []
+    for k, (small, big) in enumerate(order):
+        d = local[k * n:(k + 1) * n] @ small.axes.T + small.centre - big.centre
+        near = within_ball(d, big.reach())
+        near_local.append(d[near] @ big.axes)  # as shapes.inside computes them
+        counts.append(len(near))
+    held = shape.levels(np.array([big.size for _, big in order]), np.array(counts),
+                        np.concatenate(near_local)) <= 1.0
+    owner = np.repeat(np.arange(len(order)), counts)
+    return [int(c) / n for c in np.bincount(owner[held], minlength=len(order))]

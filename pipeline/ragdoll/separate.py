@@ -18,6 +18,7 @@ from autoragdoll.pipeline.ragdoll.fit import (
     grow,
     near_pairs,
     overlap,
+    overlaps,
 )
 from autoragdoll.pipeline.ragdoll.measure import COVERAGE_GROW
 from autoragdoll.pipeline.ragdoll.shapes import EPS, vector_norm, within_ball, within_level
@@ -109,9 +110,13 @@ def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: in
         return seen[key]
 
     for rounds in range(MAX_SHRINK_ROUNDS):
+        pairs = near_pairs(fits)
+        jointed = [(a, b) for a, b in pairs if (a, b) in adjacent]
+        share = dict(zip(jointed, overlaps([(fits[a], fits[b]) for a, b in jointed], rng),
+                         strict=True))
         offenders = [
-            (a, b) for a, b in near_pairs(fits)
-            if (overlap(fits[a], fits[b], rng) > ADJACENT_OVERLAP_LIMIT
+            (a, b) for a, b in pairs
+            if (share[a, b] > ADJACENT_OVERLAP_LIMIT
                 if (a, b) in adjacent else not is_apart(fits[a], fits[b]))
         ]
         if not offenders:

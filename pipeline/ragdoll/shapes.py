@@ -99,9 +99,18 @@ def quantile(x: F64, q: float) -> float:
 def _unit_ball(n: int, rng: np.random.Generator) -> F64:
     """(n, 3) points uniform in the unit ball (standard_normal: the numbers rng.normal
     gives, a little faster)."""
-    ball = rng.standard_normal((n, 3))
-    ball *= (rng.random(n) ** (1.0 / 3.0) / row_norms(ball))[:, None]
-    return ball
+    return _to_ball(*_ball_draws(n, rng))
+
+
+def _ball_draws(n: int, rng: np.random.Generator) -> tuple[F64, F64]:
+    """The random numbers of n unit-ball points: (n, 3) normal directions, n radii."""
+    return rng.standard_normal((n, 3)), rng.random(n)
+
+
+def _to_ball(normal: F64, radii: F64) -> F64:
+    """Unit-ball points of :func:`_ball_draws` (``normal`` scaled in place)."""
+    normal *= (radii ** (1.0 / 3.0) / row_norms(normal))[:, None]
+    return normal
 
 
 class Shape(ABC):
@@ -146,6 +155,25 @@ class Shape(ABC):
     @abstractmethod
     def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
         """The samples :meth:`draws` stand for, inside a body of this size (local frame)."""
+
+    def draws_many(self, k: int, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
+        """k successive :meth:`draws` of n samples each (the same numbers), stacked."""
+        each = [self.draws(n, rng) for _ in range(k)]
+        return tuple(np.concatenate(parts) for parts in zip(*each, strict=True))
+
+    def place_many(self, sizes: F64, n: int, draws: tuple[F64, ...]) -> F64:
+        """:meth:`place` of each run of n stacked draws in a body of its size (k, p)."""
+        return np.concatenate([
+            self.place(size, tuple(d[k * n:(k + 1) * n] for d in draws))
+            for k, size in enumerate(sizes)
+        ])
+
+    def levels(self, sizes: F64, counts: I64, q: F64) -> F64:
+        """:meth:`level` of each run of stacked local points, counts[k] of them in a body of
+        size sizes[k] (the same numbers)."""
+        parts = np.split(q, np.cumsum(counts)[:-1])
+        return np.concatenate([self.level(size, part) for size, part in zip(sizes, parts,
+                                                                            strict=True)])
 
     @abstractmethod
     def radius(self, size: F64) -> float:
@@ -345,13 +373,57 @@ class Capsule(Shape):
         """The unit ball, then which points lie in the cylinder, their radii and heights."""
         return _unit_ball(n, rng), rng.random(n), rng.random(n), rng.random(n)
 
+    def draws_many(self, k: int, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
+        raw = [(*_ball_draws(n, rng), rng.random(n), rng.random(n), rng.random(n))
+               for _ in range(k)]
+        normal, radii, part, radial, heights = (np.concatenate(x) for x in zip(*raw, strict=True))
+        return _to_ball(normal, radii), part, radial, heights
+
+    def place_many(self, sizes: F64, n: int, draws: tuple[F64, ...]) -> F64:
+        r = np.repeat(np.asarray(sizes, np.float64)[:, 0], n)
+        h = np.repeat(np.asarray(sizes, np.float64)[:, 1], n)
+        return self._place(r, h, (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r), draws)
+
+    def levels(self, sizes: F64, counts: I64, q: F64) -> F64:
+        """The levels of each run at once: per-point radius, half height and the
+        radicand's factor (computed per body as :meth:`level` does)."""
+        sizes = np.asarray(sizes, np.float64)
+        q = np.asarray(q, np.float64)
+        four = np.array([4.0 * (float(r) ** 2 - float(h) ** 2) for r, h in sizes])
+        r, h, four = (np.repeat(v, counts) for v in (sizes[:, 0], sizes[:, 1], four))
+        x, z = q[:, 0], q[:, 2]
+        rho = np.hypot(x, z)
+        a = np.abs(q[:, 1])
+        side = rho / r
+        flat = h <= EPS
+        capped = (~flat & (side * h < a)).nonzero()[0]
+        if flat.any():
+            sphere = flat.nonzero()[0]
+            side[sphere] = np.sqrt(rho[sphere] ** 2 + a[sphere] ** 2) / r[sphere]
+        if len(capped):
+            ac, rc, hc = a[capped], rho[capped], h[capped]
+            c = ac**2 + rc**2
+            b = 2.0 * ac * hc
+            disc = np.maximum(b**2 + four[capped] * c, 0.0)
+            side[capped] = 2.0 * c / np.maximum(b + np.sqrt(disc), EPS)
+        return side
+
     def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
-        ball, part, radii, heights = draws
         r, h = float(size[0]), float(size[1])
-        in_cyl = (part < (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r)).nonzero()[0]
-        radial = np.sqrt(radii[in_cyl]) * r
-        y = (heights[in_cyl] * 2.0 - 1.0) * h
-        pts = ball * r
+        return self._place(r, h, (2.0 * h) / (2.0 * h + 4.0 / 3.0 * r), draws)
+
+    @staticmethod
+    def _place(r: F64 | float, h: F64 | float, share: F64 | float,
+               draws: tuple[F64, ...]) -> F64:
+        """Samples of radius r and half height h (floats, or one of each per sample), the
+        points whose draw is below ``share`` in the cylinder."""
+        ball, part, radii, heights = draws
+        in_cyl = (part < share).nonzero()[0]
+        r_cyl = r[in_cyl] if isinstance(r, np.ndarray) else r
+        h_cyl = h[in_cyl] if isinstance(h, np.ndarray) else h
+        radial = np.sqrt(radii[in_cyl]) * r_cyl
+        y = (heights[in_cyl] * 2.0 - 1.0) * h_cyl
+        pts = ball * (r[:, None] if isinstance(r, np.ndarray) else r)
         pts[:, 1] += np.where(ball[:, 1] >= 0, h, -h)  # the caps' centres
         x, z = ball[in_cyl, 0], ball[in_cyl, 2]
         norm = np.maximum(np.sqrt(x * x + z * z), EPS)
