@@ -190,12 +190,14 @@ def _own_volumes(fits: list[Fit], seed: int) -> F64:
     for a, b in fitting.near_pairs(fits):
         near[a].append(b)
         near[b].append(a)
+    samples = fitting.samples_inside(fits, OVERLAP_SAMPLES, rng)
+    tests = [(i, j) for i in range(len(fits)) for j in sorted(near[i])]
+    held = fitting.inside_many([(fits[j], samples[i]) for i, j in tests])
+    k = [np.ones(len(pts)) for pts in samples]
+    for (i, _), h in zip(tests, held, strict=True):
+        k[i] += h
     for i, f in enumerate(fits):
-        pts = f.sample_inside(OVERLAP_SAMPLES, rng)
-        k = np.ones(len(pts))
-        for j in sorted(near[i]):
-            k += fits[j].inside(pts)
-        out[i] = f.volume() * float(np.mean(1.0 / k))
+        out[i] = f.volume() * float(np.mean(1.0 / k[i]))
     return out
 
 

@@ -365,22 +365,42 @@ def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:
 
 
 def overlaps(pairs: list[tuple[Fit, Fit]], rng: np.random.Generator) -> list[float]:
-    """:func:`overlap` of each pair in turn, the same draws and numbers; the bodies' samples
-    drawn, placed and tested for all pairs at once when every body has one shape."""
-    if len({f.shape.kind for pair in pairs for f in pair}) != 1:
-        return [overlap(a, b, rng) for a, b in pairs]
+    """:func:`overlap` of each pair in turn, the same draws and numbers (see
+    :func:`samples_inside` and :func:`inside_many`)."""
     n = OVERLAP_SAMPLES // 4
     order = [(a, b) if a.volume() <= b.volume() else (b, a) for a, b in pairs]
-    shape = order[0][0].shape
-    local = shape.place_many(np.array([small.size for small, _ in order]), n,
-                             shape.draws_many(len(order), n, rng))
-    near_local, counts = [], []
-    for k, (small, big) in enumerate(order):
-        d = local[k * n:(k + 1) * n] @ small.axes.T + small.centre - big.centre
-        near = within_ball(d, big.reach())
-        near_local.append(d[near] @ big.axes)  # as shapes.inside computes them
-        counts.append(len(near))
-    held = shape.levels(np.array([big.size for _, big in order]), np.array(counts),
-                        np.concatenate(near_local)) <= 1.0
-    owner = np.repeat(np.arange(len(order)), counts)
-    return [int(c) / n for c in np.bincount(owner[held], minlength=len(order))]
+    pts = samples_inside([small for small, _ in order], n, rng)
+    held = inside_many([(big, p) for (_, big), p in zip(order, pts, strict=True)])
+    return [int(np.count_nonzero(h)) / n for h in held]
+
+
+def samples_inside(fits: list[Fit], n: int, rng: np.random.Generator) -> list[F64]:
+    """:meth:`Fit.sample_inside` of n points of each body in turn, the same draws and points;
+    all drawn, then placed at once, when the bodies have one shape."""
+    if len({f.shape.kind for f in fits}) != 1:
+        return [f.sample_inside(n, rng) for f in fits]
+    shape = fits[0].shape
+    local = shape.place_many(np.array([f.size for f in fits]), n,
+                             shape.draws_many(len(fits), n, rng))
+    return [local[k * n:(k + 1) * n] @ f.axes.T + f.centre for k, f in enumerate(fits)]
+
+
+def inside_many(tests: list[tuple[Fit, F64]]) -> list[NDArray[np.bool_]]:
+    """:meth:`Fit.inside` of each (body, world points) test, the same verdicts; the levels of
+    all tests at once when the bodies have one shape."""
+    if len({f.shape.kind for f, _ in tests}) != 1:
+        return [f.inside(p) for f, p in tests]
+    near, local = [], []
+    for f, p in tests:
+        d = p - f.centre
+        near.append(within_ball(d, f.reach()))
+        local.append(d[near[-1]] @ f.axes)  # as shapes.inside computes them
+    counts = np.array([len(k) for k in near])
+    held = tests[0][0].shape.levels(np.array([f.size for f, _ in tests]), counts,
+                                    np.concatenate(local)) <= 1.0
+    out = []
+    for (_, p), k, h in zip(tests, near, np.split(held, np.cumsum(counts)[:-1]), strict=True):
+        test = np.zeros(len(p), bool)
+        test[k] = h
+        out.append(test)
+    return out
