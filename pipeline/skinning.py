@@ -530,8 +530,7 @@ def _prune(dense: F64, max_influences: int) -> tuple[I64, F64]:
     n, j = dense.shape
     k = min(max_influences, j, SLOTS)
     clean = np.where(np.isfinite(dense), np.clip(dense, 0.0, None), 0.0)
-    top = np.argsort(-clean, axis=1, kind="stable")[:, :k]
-    w = np.take_along_axis(clean, top, axis=1)
+    top, w = _largest(clean, k)
     w = np.where(w >= MIN_WEIGHT * w[:, :1], w, 0.0)
     total = w.sum(axis=1, keepdims=True)
     lost = total[:, 0] <= 0.0
@@ -542,3 +541,16 @@ def _prune(dense: F64, max_influences: int) -> tuple[I64, F64]:
     joints[:, :k] = np.where(w > 0.0, top, 0)
     weights[:, :k] = w
     return joints, weights
+
+
+def _largest(values: F64, k: int) -> tuple[I64, F64]:
+    """Columns (n, k) and values of each row's k largest entries, largest first, ties to
+    the lower column (the order of a stable sort); ``values`` is overwritten."""
+    rows = np.arange(len(values))
+    top = np.empty((len(values), k), dtype=np.int64)
+    out = np.empty((len(values), k), dtype=np.float64)
+    for c in range(k):  # k argmax passes: cheaper than sorting every row for k <= SLOTS
+        top[:, c] = np.argmax(values, axis=1)
+        out[:, c] = values[rows, top[:, c]]
+        values[rows, top[:, c]] = -np.inf
+    return top, out
