@@ -8,16 +8,18 @@ For the rigged vertices the weights of joint ``i`` solve the sparse system
 
     (L + A H) w_i = A H p_i
 
-with ``L`` the cotangent stiffness matrix (negative cotangents clamped to 0, so weights
-stay in [0, 1] and sum to 1), ``A`` the lumped vertex areas, ``H_vv = c / d(v)^2`` for
-the distance ``d(v)`` to the nearest bone visible from ``v`` (the segment to the bone's
-closest point does not cross the surface), and ``p_i(v)`` the share of joint ``i`` among
-the nearest visible bones (ties split). Vertices that see no bone get ``H = 0`` and take
-their weights from their neighbours. ``L`` has no edges between connected components, so
-each body diffuses on its own; a body none of whose vertices sees a bone (or every body,
-when ray casting is unavailable) ignores visibility and uses plain nearest-bone heat. So
-does a vertex with no positive cotangent weight to any neighbour (no face, or only slivers
-and obtuse angles), which has no neighbours to take weights from.
+with ``L`` the cotangent stiffness matrix (cotangents clamped to [0, COT_MAX]: negative ones
+to 0, so weights stay in [0, 1] and sum to 1; a sliver's near-zero angle to COT_MAX, whose
+cotangent of up to 1e14 would otherwise weld two vertices and stall the iteration), ``A``
+the lumped vertex areas, ``H_vv = c / d(v)^2`` for the distance ``d(v)`` to the nearest bone
+visible from ``v`` (the segment to the bone's closest point does not cross the surface), and
+``p_i(v)`` the share of joint ``i`` among the nearest visible bones (ties split). Vertices
+that see no bone get ``H = 0`` and take their weights from their neighbours. ``L`` has no
+edges between connected components, so each body diffuses on its own; a body none of whose
+vertices sees a bone (or every body, when ray casting is unavailable) ignores visibility and
+uses plain nearest-bone heat. So does a vertex with no positive cotangent weight to any
+neighbour (no face, or only slivers and obtuse angles), which has no neighbours to take
+weights from.
 
 Visibility rays go through the run's shared :class:`~autoragdoll.pipeline.geometry.RigSurface`
 when every face is rigged (else through one over all faces: unrigged props and eyes hide
@@ -33,13 +35,13 @@ cluster's value is interpolated linearly to its vertices (its own value plus its
 least-squares gradient over the linked clusters times the offset from its centre), the
 coarse matrix is the Galerkin product ``P^T M P``, factored once, and the step is Jacobi,
 coarse correction, Jacobi. The iteration (single precision, or double when the diagonal
-spans more than SINGLE_RANGE, as sliver triangles' cotangents make it; a residual in
-double) starts from the coarse solution; once every column's preconditioned residual has
-fallen to PCG_RTOL of its first it takes one step more along the new direction (no
-preconditioning after it) and stops (at most PCG_MAX_STEPS steps); the weights then match
-the exact solve's to about 0.1-0.3% of a vertex's weight on average. The coarse solution alone would be off
-by about 0.5-2%: heat is weakly screened (``A H`` is ~1e-4 of the diagonal), so a smooth
-error costs almost no energy and any coarse operator misplaces it.
+peaks above SINGLE_RANGE times its median; a residual in double) starts from the coarse
+solution; once every column's preconditioned residual has fallen to PCG_RTOL of its first it
+takes one step more along the new direction (no preconditioning after it) and stops (at most
+PCG_MAX_STEPS steps); the weights then match the exact solve's to about 0.1-0.3% of a
+vertex's weight on average. The coarse solution alone would be off by about 0.5-2%: heat is
+weakly screened (``A H`` is ~1e-4 of the diagonal), so a smooth error costs almost no energy
+and any coarse operator misplaces it.
 
 Vertices outside ``mesh.rig_mask`` (props, eyes, small parts) move rigidly: each such
 connected component gets weight 1 on the proximal joint of the bone nearest to it, or on
@@ -99,7 +101,8 @@ PCG_RTOL = 0.35  # conjugate gradients take one last step at this share of each 
 PCG_MAX_STEPS = 10  # most conjugate-gradient steps
 PIN_SHARE = 0.01  # a vertex whose heat is this share of its diagonal is its own cluster
 RESIDUAL_COLUMNS = 8  # columns per double product (temporaries under glibc's 32 MB mmap threshold)
-SINGLE_RANGE = 1e6  # a diagonal spanning more than this (slivers) is iterated in double
+SINGLE_RANGE = 1e6  # a diagonal peaking above this times its median is iterated in double
+COT_MAX = 100.0  # largest cotangent weight (an angle of 0.57 degrees)
 SOLVE_ENTRIES = 5_500_000  # vertices x weight columns iterated together (~130 MB of blocks)
 
 
@@ -234,7 +237,8 @@ def _heat_sources(
 
 
 def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
-    """Cotangent stiffness matrix (n, n) with cotangents clamped >= 0, and vertex areas (n,).
+    """Cotangent stiffness matrix (n, n) with cotangents clamped to [0, COT_MAX], and vertex
+    areas (n,).
 
     One coordinate plane at a time (no (m, 3, 3) corners), with the sums ``cross_rows``,
     ``np.linalg.norm`` and ``np.einsum`` make.
@@ -275,8 +279,8 @@ def _double_areas(corner: list[list[F64]]) -> F64:
 
 
 def _half_cotangents(corner: list[list[F64]], c: int, positive: BoolA, safe: F64) -> F64:
-    """(m,) half the clamped cotangent of each face's angle at corner ``c`` (0 on faces
-    without area); the dot product summed as ``np.einsum("fk,fk->f")`` sums it."""
+    """(m,) half the cotangent, clamped to [0, COT_MAX], of each face's angle at corner ``c``
+    (0 on faces without area); the dot product summed as ``np.einsum("fk,fk->f")`` sums it."""
     e1 = [corner[(c + 1) % 3][k] - corner[c][k] for k in range(3)]
     e2 = [corner[(c + 2) % 3][k] - corner[c][k] for k in range(3)]
     for k in range(3):
@@ -286,7 +290,7 @@ def _half_cotangents(corner: list[list[F64]], c: int, positive: BoolA, safe: F64
     dot += e1[1]
     dot /= safe
     dot[~positive] = 0.0
-    np.clip(dot, 0.0, None, out=dot)
+    np.clip(dot, 0.0, COT_MAX, out=dot)
     dot *= 0.5
     return dot
 
@@ -353,9 +357,9 @@ def _solve_two_level(system: sp.csr_matrix, rhs: F64, verts: F64, area: F64,
     label = _clusters(verts, edges, area, heat_mass > PIN_SHARE * diagonal,
                       int(np.clip(len(verts) / COARSE_RATIO, COARSE_MIN, COARSE_MAX)))
     # the preconditioner and the iteration run in single precision unless the diagonal
-    # spans more than SINGLE_RANGE; the residual the iteration starts from, and the sum it
-    # ends with, in double
-    work = np.float32 if diagonal.max() <= SINGLE_RANGE * diagonal.min() else np.float64
+    # peaks above SINGLE_RANGE times its median; the residual the iteration starts from,
+    # and the sum it ends with, in double
+    work = np.float32 if diagonal.max() <= SINGLE_RANGE * np.median(diagonal) else np.float64
     prolong = _linear_prolongation(label, verts, area, edges).astype(work)
     del edges, label
     a32 = system.astype(work)

@@ -269,3 +269,16 @@ def test_a_vertex_with_no_neighbour_and_no_bone_in_sight_takes_the_nearest_bone(
     t = np.clip(np.einsum("ij,ij->i", extra - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0, 1)
     nearest = int(skel.bones[np.argmin(np.linalg.norm(a + t[:, None] * (b - a) - extra, axis=1)), 0])
     assert w[-1, nearest] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_a_sliver_angle_weighs_at_most_cot_max() -> None:
+    """A near-zero angle's cotangent (here about 1e9) is clamped to COT_MAX; the other
+    angles keep their cotangents."""
+    verts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1e-9, 0.0], [0.0, 1.0, 0.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    stiffness, _ = skinning.cotangent_stiffness(verts, faces)
+    off = -stiffness.toarray()
+    np.fill_diagonal(off, 0.0)
+    assert off.max() <= 0.5 * skinning.COT_MAX * (1 + 1e-12)
+    assert off[1, 2] == pytest.approx(0.5 * skinning.COT_MAX)  # the edge facing the sliver angle
+    assert off[0, 3] == pytest.approx(0.5)  # the right isosceles face: cot 45 degrees = 1, halved
