@@ -222,15 +222,17 @@ def mesh_volume(mesh: Mesh) -> float:
     faces = mesh.faces[geometry.all_marked(np.asarray(mesh.rig_mask, bool), mesh.faces)]
     if len(faces) == 0:
         return 0.0
-    v = np.asarray(mesh.vertices, np.float64)
+    vt = np.asarray(mesh.vertices, np.float64).T.copy()
     # one (m, 3) corner table per coordinate, centred on the mean corner (each coordinate's
-    # corners summed in order, face after face, as numpy sums the (3m, 3) corner rows)
-    x, y, z = (xk - np.cumsum(xk.ravel())[-1] / xk.size for xk in (v[:, k][faces] for k in range(3)))
-    cx = y[:, 1] * z[:, 2] - z[:, 1] * y[:, 2]  # b x c, b and c the 2nd and 3rd corners:
-    cy = z[:, 1] * x[:, 2] - x[:, 1] * z[:, 2]  # np.cross's own sums
-    cz = x[:, 1] * y[:, 2] - y[:, 1] * x[:, 2]
+    # corners summed in order, face after face, as numpy sums the (3m, 3) corner rows), then
+    # stored corner by corner, (3, m)
+    x, y, z = ((xk - np.cumsum(xk.ravel())[-1] / xk.size).T.copy()
+               for xk in (vt[k][faces] for k in range(3)))
+    cx = y[1] * z[2] - z[1] * y[2]  # b x c, b and c the 2nd and 3rd corners:
+    cy = z[1] * x[2] - x[1] * z[2]  # np.cross's own sums
+    cz = x[1] * y[2] - y[1] * x[2]
     # a . (b x c) with einsum's order of the three products (first and last, then middle)
-    dots = (x[:, 0] * cx + z[:, 0] * cz) + y[:, 0] * cy
+    dots = (x[0] * cx + z[0] * cz) + y[0] * cy
     return abs(float(dots.sum()) / 6.0)
 
 

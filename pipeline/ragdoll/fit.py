@@ -118,8 +118,7 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     rigged = np.flatnonzero(owner >= 0)
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
-    v0 = verts[faces[:, 0]]
-    area = row_norms(geometry.cross_rows(verts[faces[:, 1]] - v0, verts[faces[:, 2]] - v0))
+    area = _cross_lengths(verts, faces)
     if len(faces) == 0 or float(area.sum()) <= EPS:
         return verts[rigged], owner[rigged]
     # Its own draw order (faces by rng.choice, then barycentrics): the fitted bodies, and the
@@ -139,6 +138,20 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
                          for k in range(3)], axis=1)
         label[mixed] = cand[mixed, np.argmin(dist, axis=1)]
     return np.vstack([verts[rigged], samples]), np.concatenate([owner[rigged], label])
+
+
+def _cross_lengths(verts: F64, faces: I64) -> F64:
+    """Twice each face's area: row_norms(cross_rows(v1 - v0, v2 - v0)), the same products and
+    sums, on one contiguous array per coordinate and corner (faster than the rows' columns)."""
+    vx, vy, vz = verts.T.copy()
+    f0, f1, f2 = faces.T.copy()
+    x0, y0, z0 = vx[f0], vy[f0], vz[f0]
+    ax, ay, az = vx[f1] - x0, vy[f1] - y0, vz[f1] - z0
+    bx, by, bz = vx[f2] - x0, vy[f2] - y0, vz[f2] - z0
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    return np.asarray(np.sqrt(cx * cx + cy * cy + cz * cz), np.float64)
 
 
 def vertex_points(pts: F64, group: I64, n_vert: int) -> F64:
