@@ -10,6 +10,7 @@ always gets a spine.
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import Any
 
 import networkx as nx
@@ -35,8 +36,8 @@ from autoragdoll.pipeline.results import (
 STAGE = "chordal_axis"
 TEDDY_SLACK = 1.0  # circle test: points within SLACK x half the edge length
 # A leaf branch of a non-biped survives only if at least this many times as long as the body
-# is wide (2 x the inscribed radius) where it joins: outline noise, the corners of square
-# parts and seams between rigid parts are shorter.
+# is wide (2 x the largest inscribed radius at and just beside the junction) where it joins:
+# outline noise, the corners of square parts and seams between rigid parts are shorter.
 JOIN_WIDTHS = 1.0
 # A biped's sideways leaf chain is a limb only if, from some share of the way out
 # (ACROSS_SHARES), the rest of it is longer than this many times the body's reach beside it.
@@ -63,7 +64,8 @@ def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
     torso = biped.rebuild(graph, sil, up_alignment=up_alignment, spacing=tri.spacing)
     roles, spine_nodes = (torso.roles, torso.spine_nodes) if torso else ({}, set())
     narrow = (_prune_inner_growths(graph, sil.geometry, _torso_nodes(roles), spine_nodes)
-              if torso else _prune_narrow_joins(graph, boundary))
+              if torso else _prune_narrow_joins(graph, boundary,
+                                                frozenset(n for cut in cuts for n in cut)))
     bridges = _connect_components(graph)
     if graph.g.number_of_edges() == 0:
         raise DegenerateSkeleton("the chordal axis is empty after pruning", stage=STAGE)
@@ -162,29 +164,63 @@ def _prune_short(graph: AxisGraph, min_edges: int) -> None:
                 break
 
 
-def _prune_narrow_joins(graph: AxisGraph, boundary: object) -> int:
+def _prune_narrow_joins(graph: AxisGraph, boundary: object,
+                        loop_ends: frozenset[int] = frozenset()) -> int:
     """Drop leaf chains shorter than JOIN_WIDTHS x the body's width at their junction,
-    shortest first, while more than two leaves remain; return how many were dropped."""
+    shortest first, while more than two leaves remain; return how many were dropped. A
+    chain ending at a cut cycle's end (``loop_ends``: half a handle) is kept; the width at
+    a trunk's end forked in two is measured just beside the fork (:func:`_join_width`)."""
     g, pos = graph.g, graph.pos
     dropped = 0
     while sum(1 for n in g.nodes if g.degree(n) == 1) > 2:
         best: tuple[float, list[int]] | None = None
+        leaves = []
         for ch in chains(g):
             ends = (g.degree(ch[0]), g.degree(ch[-1]))
             if sorted(ends)[0] != 1 or max(ends) < 3:
                 continue
             leaf_first = ends[0] == 1
-            junction = ch[-1] if leaf_first else ch[0]
+            if (ch[0] if leaf_first else ch[-1]) in loop_ends:
+                continue
+            leaves.append(ch if leaf_first else ch[::-1])
+        forks = Counter(ch[-1] for ch in leaves)
+        for ch in leaves:
+            junction = ch[-1]
             p = np.array([pos[n] for n in ch])
             length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-            width = 2.0 * float(node_radius(graph, [junction], boundary)[0])
+            if forks[junction] >= 2 and g.degree(junction) == 3:  # a trunk's end forked in two
+                width = _join_width(graph, junction, set(ch) - {junction}, boundary)
+            else:
+                width = 2.0 * float(node_radius(graph, [junction], boundary)[0])
             if length < JOIN_WIDTHS * width and (best is None or length / width < best[0]):
-                best = (length / width, ch[:-1] if leaf_first else ch[1:])
+                best = (length / width, ch[:-1])
         if best is None:
             return dropped
         g.remove_nodes_from(best[1])
         dropped += 1
     return dropped
+
+
+def _join_width(graph: AxisGraph, junction: int, leaf: set[int], boundary: object) -> float:
+    """The body's width where a trunk's end forks into two leaf chains: twice the largest
+    distance to the outline at the junction or on the rest of the axis within that distance
+    of it. A fork into a rounded end's two corners sits near the end, where the outline is
+    close on three sides, and its own distance would take the body for half as wide as it
+    is (a capsule seen a degree off its best view then kept both corners as limbs)."""
+    g, pos = graph.g, graph.pos
+    reach = float(node_radius(graph, [junction], boundary)[0])
+    near, seen, todo = [junction], {junction}, [(junction, 0.0)]
+    while todo:
+        node, walked = todo.pop()
+        for nxt in g.neighbors(node):
+            if nxt in seen or nxt in leaf:
+                continue
+            step = walked + float(np.linalg.norm(np.asarray(pos[nxt]) - np.asarray(pos[node])))
+            if step <= reach:
+                seen.add(nxt)
+                near.append(nxt)
+                todo.append((nxt, step))
+    return 2.0 * float(node_radius(graph, near, boundary).max())
 
 
 def _prune_inner_growths(graph: AxisGraph, outline: Any, torso: set[int], spine: set[int]) -> int:

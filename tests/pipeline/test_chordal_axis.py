@@ -74,3 +74,32 @@ def test_spine_runs_up_the_middle_of_a_wide_torso() -> None:
     spine = np.concatenate([b for b, s in zip(axis.branches, axis.spine, strict=True) if s])
     assert np.ptp(spine[:, 1]) > 0.4  # runs up, not sideways
     assert np.abs(spine[:, 0]).max() < 0.05  # on the mid-line
+
+
+@pytest.mark.parametrize("turn_deg", [-3.0, -1.5, -0.5, 0.5, 1.5, 3.0])
+def test_a_stalks_rounded_ends_are_no_limbs_from_any_nearby_view(turn_deg: float) -> None:
+    """A lying stalk of capsules (2 m, radius 15 cm, its far end bent 30 cm aside) seen a
+    few degrees either side of its best view: each rounded end's outline forks the axis
+    toward two corners, legs about 17 cm long from a fork only 7.5 cm from the outline. The
+    body is 30 cm wide just beside the fork, so each fork loses a leg and the axis is one
+    branch from end to end (the fork's own distance to the outline kept all four legs)."""
+    from scipy.spatial.transform import Rotation
+
+    from autoragdoll.pipeline import mesh_io
+    from autoragdoll.pipeline.results import Projection, frozen_array
+    from tests.pipeline.test_end_joints import _stalk
+
+    opts = PipelineOptions()
+    glb = _stalk([(0.0, 0.15, 0.0), (1.0, 0.15, 0.0), (2.0, 0.15, 0.3)], 0.15)
+    mesh = mesh_io.load_mesh(glb, file_type="glb", options=opts)
+    up, v = np.asarray(mesh.up), np.asarray(mesh.vertices)
+    best = projection.run(mesh, options=opts)
+    basis = best.basis @ Rotation.from_rotvec(np.deg2rad(turn_deg) * up).as_matrix().T
+    view = Projection(basis=frozen_array(basis), points=frozen_array(v @ basis[:2].T),
+                      depth=frozen_array(v @ basis[2]), area=best.area, pca_area=best.pca_area)
+    sil = silhouette.run(mesh, view, options=opts)
+    tri = triangulation.run(sil, options=opts)
+    axis = chordal_axis.run(tri, sil, up_alignment=float(abs(up @ basis[1])), options=opts)
+    assert len(axis.branches) == 1
+    ends = np.array([axis.branches[0][0], axis.branches[0][-1]])
+    assert np.linalg.norm(ends[0] - ends[1]) > 1.8  # it runs from end to end
