@@ -209,9 +209,9 @@ def _join_width(graph: AxisGraph, junction: int, leaf: set[int], boundary: objec
     is (a capsule seen a degree off its best view then kept both corners as limbs)."""
     g, pos = graph.g, graph.pos
     reach = float(node_radius(graph, [junction], boundary)[0])
-    near, seen, todo = [junction], {junction}, [(junction, 0.0)]
-    while todo:
-        node, walked = todo.pop()
+    near, seen, frontier = [junction], {junction}, [(junction, 0.0)]
+    while frontier:
+        node, walked = frontier.pop()
         for nxt in g.neighbors(node):
             if nxt in seen or nxt in leaf:
                 continue
@@ -219,7 +219,7 @@ def _join_width(graph: AxisGraph, junction: int, leaf: set[int], boundary: objec
             if step <= reach:
                 seen.add(nxt)
                 near.append(nxt)
-                todo.append((nxt, step))
+                frontier.append((nxt, step))
     return 2.0 * float(node_radius(graph, near, boundary).max())
 
 
