@@ -1,7 +1,9 @@
 """Compare generated skeletons with reference rigs: glTF skins, elephant.tgf, procedural truth.
 
 Run: ``python -m bench.bench_truth`` (``--models`` for the glTF reference rigs only; ``--bones``
-adds a per-humanBone table of the named-joint error and its offset). For each
+adds a per-humanBone table of the named-joint error and its offset; ``--rigs A.glb B.glb ...``
+scores those rigged GLBs instead of the dev set, with humanBones read off their Mixamo or
+Unreal bone names). For each
 model it prints, as shares of the model's height: the mean distance from each reference joint
 to our nearest bone (recall) and from each of our joints to the nearest reference bone
 (precision), plus joint counts. Then, in RigNet units (shares of the longest bounding-box
@@ -9,7 +11,8 @@ side): CD-J2J, the symmetric chamfer distance between the two joint sets, and CD
 symmetric joint-to-bone chamfer distance; the joint-count ratio (ours / reference); and the
 named-joint error, the mean distance between our joint for a VRM humanBone and the reference
 rig's joint for it, as a share of the height (over the bones both rigs name). Reference joints
-of a skin are its bind pose: mesh node world matrix @ inverse(inverseBindMatrix). A line per
+of a skin are its bind pose: the skin's bind matrix (where the loader stands its mesh) @
+inverse(inverseBindMatrix). A line per
 RigNet ``*_rig.txt`` sidecar follows: the same scores against that learned rigger's own
 prediction, which is no artist's rig.
 """
@@ -23,7 +26,7 @@ from typing import Any
 import numpy as np
 import pygltflib
 
-from autoragdoll.pipeline import samples
+from autoragdoll.pipeline import bind_pose, bone_names, glb, samples
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import Skeleton
@@ -57,8 +60,29 @@ REFERENCE_HUMANOID: dict[str, dict[str, str | int]] = {
 VRM_REQUIRED = ("hips", "spine", "head",
                 *(f"{s}{b}" for s in ("left", "right")
                   for b in ("UpperLeg", "LowerLeg", "Foot", "UpperArm", "LowerArm", "Hand")))
+# humanBones scored in the named-joint error (those the dev reference maps carry).
+SCORED_BONES = ("hips", "spine", "chest", "neck", "head",
+                *(f"{s}{b}" for s in ("left", "right")
+                  for b in ("Shoulder", "UpperArm", "LowerArm", "Hand", "UpperLeg", "LowerLeg",
+                            "Foot", "Toes")))
 TRUTH_MODELS = ("cesiumman.glb", "sinbad.glb", "robot_expressive.glb", "fox.glb",
                 "riggedsimple.glb")
+
+
+def named_reference(names: list[str | None]) -> dict[str, str | int]:
+    """humanBone -> joint name, read off a rig named by the Mixamo or Unreal standard (any
+    prefix before Mixamo's names, such as ``mixamorig:`` or ``mixamorig1:``)."""
+    present = {n for n in names if n}
+    for scheme in (bone_names.MIXAMO, bone_names.UNREAL):
+        found: dict[str, str | int] = {}
+        for bone in SCORED_BONES:
+            want = scheme.get(bone)
+            hit = [n for n in present if want and (n == want or n.endswith(":" + want))]
+            if hit:
+                found[bone] = hit[0]
+        if all(b in found for b in VRM_REQUIRED):
+            return found
+    return {}
 
 
 def _local(node: pygltflib.Node) -> np.ndarray:
@@ -86,9 +110,17 @@ def skin_reference_named(path: Path) -> tuple[np.ndarray, np.ndarray, list[str |
     g = pygltflib.GLTF2().load(str(path))
     blob = g.binary_blob()
     parent = {c: i for i, n in enumerate(g.nodes) for c in (n.children or [])}
+    data = path.read_bytes()
+    fmt = path.suffix[1:].lower()
+    header = glb.read_json(data, fmt)
 
     def world(i: int) -> np.ndarray:
         return world(parent[i]) @ _local(g.nodes[i]) if i in parent else _local(g.nodes[i])
+
+    def placed(skin: int) -> np.ndarray:  # where the loader stands the skin's mesh
+        bind = bind_pose.bind_matrix(header, data, fmt, skin)
+        return bind if bind is not None else world(next(i for i, n in enumerate(g.nodes)
+                                                       if n.skin == skin))
 
     joints: list[np.ndarray] = []
     bones: list[tuple[int, int]] = []
@@ -99,8 +131,7 @@ def skin_reference_named(path: Path) -> tuple[np.ndarray, np.ndarray, list[str |
         view = g.bufferViews[acc.bufferView]
         off = (view.byteOffset or 0) + (acc.byteOffset or 0)
         ibm = np.frombuffer(blob, np.float32, acc.count * 16, off).reshape(-1, 4, 4)
-        mesh_node = next(i for i, n in enumerate(g.nodes) if n.skin == s)
-        pos = (world(mesh_node) @ np.linalg.inv(ibm.transpose(0, 2, 1).astype(float)))[:, :3, 3]
+        pos = (placed(s) @ np.linalg.inv(ibm.transpose(0, 2, 1).astype(float)))[:, :3, 3]
         for k, j in enumerate(skin.joints):
             if j not in index:
                 index[j] = len(joints)
@@ -220,14 +251,16 @@ def _frame(skel: Skeleton) -> np.ndarray:
     return np.stack([up, fwd, np.cross(up, fwd)])
 
 
-def truth_table() -> list[dict[str, Any]]:
-    """One row of scores per reference-rigged dev model."""
+def truth_table(paths: list[Path] | None = None) -> list[dict[str, Any]]:
+    """One row of scores per reference-rigged model: the dev set's, or ``paths`` (rigged GLBs;
+    their humanBones are read off Mixamo or Unreal bone names)."""
     rows = []
-    for name in TRUTH_MODELS:
-        path = MODELS / name
+    for path in paths if paths is not None else [MODELS / n for n in TRUTH_MODELS]:
+        name = path.name
         if not path.exists():
             continue
         joints, bones, names = skin_reference_named(path)
+        truth = REFERENCE_HUMANOID.get(name) or named_reference(names)
         res = run_pipeline(MeshSource(path.read_bytes(), path.suffix[1:]), PipelineOptions())
         v = res.mesh.vertices
         height = float(np.ptp(v @ res.mesh.up))
@@ -236,12 +269,10 @@ def truth_table() -> list[dict[str, Any]]:
                                **rignet_scores(res.skeleton, joints, bones,
                                                float(np.ptp(v, axis=0).max()))}
         row["classification"] = getattr(res.skeleton, "classification", "")
-        err, req = named_error(res.skeleton, joints, names, REFERENCE_HUMANOID.get(name, {}),
-                               height)
+        err, req = named_error(res.skeleton, joints, names, truth, height)
         row["named_error"], row["vrm_required"] = err, req
         row["bones"] = {b: _frame(res.skeleton) @ d / height for b, d in
-                        bone_offsets(res.skeleton, joints, names,
-                                     REFERENCE_HUMANOID.get(name, {})).items()}
+                        bone_offsets(res.skeleton, joints, names, truth).items()}
         rows.append(row)
     return rows
 
@@ -284,10 +315,14 @@ def print_bone_table(rows: list[dict[str, Any]]) -> None:
 
 
 def main() -> None:
-    rows = truth_table()
+    args = sys.argv[1:]
+    rigs = [Path(a) for a in args[args.index("--rigs") + 1:]] if "--rigs" in args else None
+    rows = truth_table(rigs)
     print_truth_table(rows)
     if "--bones" in sys.argv[1:]:
         print_bone_table(rows)
+    if rigs is not None:
+        return
     for r in prediction_table():
         print(f"against RigNet's own prediction (not an artist's rig): {r['model']} "
               f"{r['classification']}, {r['joints']} joints vs {r['ref_joints']}, "

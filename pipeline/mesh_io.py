@@ -6,9 +6,10 @@ which refuses it: OBJ/PLY materials are then skipped with the geometry kept, and
 whose buffers are not self-contained (GLB chunk or ``data:`` URI) raises
 :class:`ExternalReference`.
 
-Scenes are flattened into one mesh with each node's world transform applied. For a
-skinned glTF this is the bind pose: trimesh places the mesh by its node's world matrix
-M, and the skin's bind-pose joints are ``M @ inv(inverseBindMatrix)``, in the same frame.
+Scenes are flattened into one mesh with each node's world transform applied, except that
+a skinned glTF mesh stands where its skin puts it at the bind pose, as glTF viewers draw
+it (:mod:`autoragdoll.pipeline.bind_pose`): the bind matrix B of its skin, so the skin's
+bind-pose joints are ``B @ inv(inverseBindMatrix)``, in the same frame.
 
 Vertices are merged by position (seams in UV or normals do not split a body), degenerate
 faces and unreferenced vertices are dropped, and connected bodies are labelled, largest
@@ -34,7 +35,7 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from autoragdoll.pipeline import glb
+from autoragdoll.pipeline import bind_pose, glb
 from autoragdoll.pipeline.errors import (
     EmptyMesh,
     ExternalReference,
@@ -137,11 +138,16 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
     fmt = normalize_format(file_type)
     if len(data) == 0:
         raise EmptyMesh("upload is empty (0 bytes)", stage=STAGE)
+    placements: dict[str, NDArray[np.float64]] = {}
     if fmt in ("glb", "gltf"):
         glb.check_self_contained(data, fmt, stage=STAGE)
-        check_gltf_extensions(glb.read_json(data, fmt, stage=STAGE))
+        header = glb.read_json(data, fmt, stage=STAGE)
+        check_gltf_extensions(header)
     check_declared_counts(data, fmt, options)
-    parts = _scene_parts(_parse(_lenient_text(data, fmt), fmt))
+    scene = _parse(_lenient_text(data, fmt), fmt)
+    if fmt in ("glb", "gltf"):
+        placements = bind_pose.skinned_placements(header, data, fmt, scene)
+    parts = _scene_parts(scene, placements)
     if not parts and _sniff(data) is None:
         raise UnreadableMesh(
             f"no geometry parsed from {len(data)} bytes: not valid {fmt} data (garbage or truncated)",
@@ -500,14 +506,17 @@ def _one_line(exc: BaseException) -> str:
     return msg[:MAX_DETAIL_CHARS]
 
 
-def _scene_parts(scene: trimesh.Scene) -> list[_Part]:
-    """Every triangle geometry of the scene placed by its node's world transform."""
+def _scene_parts(scene: trimesh.Scene,
+                 placements: dict[str, NDArray[np.float64]]) -> list[_Part]:
+    """Every triangle geometry of the scene placed by its node's world transform, or by
+    ``placements`` (frame -> world matrix: a skinned mesh's bind matrix)."""
     parts: list[_Part] = []
     for node in scene.graph.nodes_geometry:
         transform, name = scene.graph[node]
         geom = scene.geometry.get(name)
         if isinstance(geom, trimesh.Trimesh):
-            parts += _geometry_parts(geom, np.asarray(transform, np.float64))
+            placed = placements.get(node, transform)
+            parts += _geometry_parts(geom, np.asarray(placed, np.float64))
     return parts
 
 
