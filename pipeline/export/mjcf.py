@@ -51,6 +51,11 @@ MIN_LENGTH = 1e-9
 # ones, and noslip passes, so resting contacts stick as Coulomb friction in rigid-body
 # engines does (MuJoCo's soft contacts otherwise creep).
 IMPRATIO = 10.0
+# MuJoCo refuses bodies whose mass or inertia is below mjMINVAL (1e-15): the bones of a
+# millimetre-sized model (or a centimetre one's fingers) have less. These floors are far
+# below any body of a model a few centimetres or more tall, which they leave alone.
+BOUND_MASS = 1e-12  # kg
+BOUND_INERTIA = 1e-14  # kg m^2
 NOSLIP_ITERATIONS = 5
 
 
@@ -58,7 +63,8 @@ def to_mjcf(doll: Ragdoll, skel: Skeleton) -> bytes:
     """MuJoCo XML bytes for the ragdoll (deterministic)."""
     up = np.asarray(doll.up, np.float64)
     root = ET.Element("mujoco", model="autoragdoll")
-    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
+    ET.SubElement(root, "compiler", angle="radian", autolimits="true",
+                  boundmass=_f(BOUND_MASS), boundinertia=_f(BOUND_INERTIA))
     ET.SubElement(root, "option", timestep=_f(_timestep(doll)), gravity=_v(-doll.gravity * up),
                   integrator="implicitfast", cone="elliptic", impratio=_f(IMPRATIO),
                   noslip_iterations=str(NOSLIP_ITERATIONS))

@@ -203,3 +203,25 @@ def test_joint_limits_are_as_stiff_as_contacts() -> None:
     for j in hinges:
         assert np.allclose(model.jnt_solref[j], model.geom_solref[floor])
         assert np.allclose(model.jnt_solimp[j][:3], model.geom_solimp[floor][:3])
+
+
+def test_a_millimetre_model_loads_and_steps() -> None:
+    """A figure 1.75 mm tall (a file in the wrong unit; an armature's 0.01 scale left on an
+    unskinned mesh gives the same for a centimetre figure's fingers): its bodies' inertias
+    fall below MuJoCo's mjMINVAL, which MuJoCo refuses; ragdoll.xml's floors (BOUND_MASS,
+    BOUND_INERTIA) let it load and fall, finite."""
+    scale = 0.001
+    from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+
+    tm = samples.make("humanoid").mesh.copy()
+    tm.apply_scale(scale)
+    res = run_pipeline(MeshSource(tm.export(file_type="glb"), "glb"),
+                       PipelineOptions(physics_preview=False))
+    assert min(float(np.min(b.inertia)) for b in res.ragdoll.bodies) < mujoco.mjMINVAL
+    model = mujoco.MjModel.from_xml_string(res.artifacts["ragdoll.xml"].decode())
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    start = float(data.xpos[1:, 1].mean())
+    mujoco.mj_step(model, data, 200)
+    assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.xpos))
+    assert float(data.xpos[1:, 1].mean()) < start  # it falls
