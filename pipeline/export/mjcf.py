@@ -32,16 +32,19 @@ import numpy as np
 
 from autoragdoll.pipeline.results import F64, Body, Constraint, ContactFriction, Ragdoll, Skeleton
 
-MAX_TIMESTEP = 0.001
+# Time step (s) of a person-sized model. The drop's cost is its number of steps; at 2 ms the
+# contacts and limits keep the 6 ms time constant they had at 1 ms (CONTACT_STEPS halved),
+# and the drop lands, separates and settles as at 1 ms on every dev model.
+MAX_TIMESTEP = 0.002
 # Height (m) of a person, the size MAX_TIMESTEP is chosen for.
 REFERENCE_HEIGHT = 1.8
 # Time step: at most this share of the smallest body's time constant sqrt(L / g).
-TIMESTEP_SHARE = 1.0 / 40.0
+TIMESTEP_SHARE = 1.0 / 20.0
 # Floor plane: below the lowest body point by this share of the model's height.
 FLOOR_CLEARANCE = 0.005
 ARMATURE_SHARE = 0.1
 # Contact time constant in time steps (MuJoCo needs at least 2).
-CONTACT_STEPS = 6
+CONTACT_STEPS = 3
 # Contact impedance: stiffer than MuJoCo's default (0.9 0.95) so landings sink in less.
 SOLIMP = "0.95 0.99 0.001"
 DIGITS = 6
