@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline.axis_graph import AxisGraph, leaf_chain, node_radius
 from autoragdoll.pipeline.results import F64, Silhouette
@@ -40,6 +41,7 @@ CROTCH_BOX_PAD = 0.01  # the box between the feet reaches this far below the out
 CROTCH_OPEN = 0.02  # a gap opening downwards starts within this of the outline's bottom
 CROTCH_FLAT = 0.02  # a gap's top points within this of its highest form its flat top
 CROTCH_MIN = 0.05  # the crotch is at least this high
+TIP_GAP = 0.25  # a piece apart from the torso extends a limb whose end is this much nearer
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,6 +216,10 @@ def _rebuild_torso(graph: AxisGraph, sil: Silhouette, hm: _Humanoid,
     roles = {pelvis_id: "pelvis", neck_id: "neck", chest_id: "chest", hm.head: "head",
              hm.legs[0]: "foot_r", hm.legs[1]: "foot_l"}
     for comp, entry in limbs:
+        tip = _limb_tip(graph, comp, cut, hm, [c for c, _ in limbs if c is not comp], spine_pts)
+        if tip is not None:  # a piece beyond another limb's end (a fingertip past a gap)
+            g.add_edge(*tip)
+            continue
         g.add_edge(entry, _attach_target(graph, set(comp), entry, hm, spine_ids, chest_id))
         roles.setdefault(entry, "limb_root")
     _drop_floating(graph, pelvis_id)
@@ -242,6 +248,24 @@ def _entry(graph: AxisGraph, comp: list[int], cut: set[int], hm: _Humanoid, spin
     cand = [n for n in comp if (g.degree(n) <= 1 or len(comp) <= 2)
             and n not in (hm.head, *hm.legs)] or list(comp)
     return min(cand, key=lambda n: (float(np.min(np.linalg.norm(spine - pos[n], axis=1))), n))
+
+
+def _limb_tip(graph: AxisGraph, comp: list[int], cut: set[int], hm: _Humanoid,
+              others: list[list[int]], spine: F64) -> tuple[int, int] | None:
+    """(node of ``comp``, leaf of another limb) joining a piece that never touched the torso
+    (the outline's gap set it apart) to the end of another limb, when that end is nearer to
+    it than TIP_GAP times the spine is: the rest of a hand or foot beyond a gap; else None."""
+    g, pos = graph.g, graph.pos
+    if set(comp) & cut or {hm.head, *hm.legs} & set(comp):
+        return None
+    leaves = [n for c in others for n in c if g.degree(n) == 1 and n not in cut]
+    if not leaves:
+        return None
+    mine = np.array([pos[n] for n in comp])
+    d, i = cKDTree(np.array([pos[n] for n in leaves])).query(mine)
+    k = int(np.argmin(d))
+    to_spine = float(np.min(np.linalg.norm(mine[:, None] - spine[None], axis=2)))
+    return (comp[k], leaves[int(i[k])]) if float(d[k]) < TIP_GAP * to_spine else None
 
 
 def _attach_target(graph: AxisGraph, comp: set[int], entry: int, hm: _Humanoid, spine: list[int],

@@ -348,6 +348,18 @@ class RigSurface:
         loc, ray, _ = self.mesh.ray.intersects_location(origins, directions, multiple_hits=True)
         return np.asarray(ray, np.int64), np.asarray(loc, np.float64).reshape(-1, 3)
 
+    def all_crossings(self, origins: F64, directions: F64) -> tuple[I64, F64, BoolA]:
+        """Like :meth:`all_hits`, plus whether each crossing enters the face's front side
+        (the ray runs against its normal: into the body, on an outward-facing surface)."""
+        if self.empty or len(origins) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float64), np.zeros(0, bool)
+        loc, ray, tri = self.mesh.ray.intersects_location(origins, directions,
+                                                         multiple_hits=True)
+        ray = np.asarray(ray, np.int64)
+        normals = np.asarray(self.mesh.face_normals, np.float64)[np.asarray(tri, np.int64)]
+        entering = np.einsum("ij,ij->i", normals, np.asarray(directions, np.float64)[ray]) < 0.0
+        return ray, np.asarray(loc, np.float64).reshape(-1, 3), entering
+
     def first_hits(self, origins: F64, directions: F64) -> tuple[I64, F64]:
         """The first crossing of each ray that hits: (ray index (h,), hit point (h, 3))."""
         if self.empty or len(origins) == 0:

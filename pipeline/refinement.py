@@ -22,6 +22,7 @@ from autoragdoll.pipeline.errors import DegenerateSkeleton
 from autoragdoll.pipeline.geometry import RigSurface
 from autoragdoll.pipeline.results import (
     F64,
+    BoolA,
     ChordalAxis,
     CurveSkeleton,
     Decomposition,
@@ -139,18 +140,18 @@ def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
     pts2 = np.concatenate(branches) if branches else np.zeros((0, 2))
     origins = pts2[:, :1] * u + pts2[:, 1:2] * v + lo * d
     dirs = np.broadcast_to(d, origins.shape)
-    ray, loc = rig.all_hits(origins, np.ascontiguousarray(dirs))
+    ray, loc, entering = rig.all_crossings(origins, np.ascontiguousarray(dirs))
     k = len(pts2)
     first, second = np.full(k, np.nan), np.full(k, np.nan)
     two = np.zeros(k, bool)
     if len(ray):
         t = loc @ d
         order = np.lexsort((t, ray))
-        ray, t = ray[order], t[order]
+        ray, t, entering = ray[order], t[order], entering[order]
         starts = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]]))
         stops = np.append(starts[1:], len(ray))
         for i, a, z in zip(ray[starts].tolist(), starts.tolist(), stops.tolist(), strict=True):
-            hits = _dedupe(t[a:z])
+            hits = _inside_spans(*_dedupe(t[a:z], entering[a:z]))
             if len(hits) < 2:
                 continue
             first[i] = 0.5 * (hits[0] + hits[1])
@@ -162,13 +163,26 @@ def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
                     strict=True))
 
 
-def _dedupe(t: F64, eps: float = 1e-9) -> F64:
+def _dedupe(t: F64, entering: BoolA, eps: float = 1e-9) -> tuple[F64, BoolA]:
     """Drop repeated hits (a ray through a shared edge hits both faces)."""
     if len(t) < 2:
-        return t
+        return t, entering
     scale = max(float(abs(t).max()), 1.0)
     keep = np.concatenate([[True], np.diff(t) > eps * scale])
-    return np.asarray(t[keep], np.float64)
+    return np.asarray(t[keep], np.float64), entering[keep]
+
+
+def _inside_spans(t: F64, entering: BoolA) -> F64:
+    """(2m,) start and end depths of the spans a ray spends inside the body, from its sorted
+    crossings (t) and whether each enters a surface: nested or overlapping shells (a joint
+    inside a robot's arm plate, a body inside its clothes) make one span. Crossings whose
+    sides do not nest (open or flipped shells) pair up in order instead."""
+    depth = np.cumsum(np.where(entering, 1, -1))
+    if len(t) == 0 or depth.min() < 0 or depth[-1] != 0:
+        return t
+    opens = np.flatnonzero(entering & (depth == 1))
+    closes = np.flatnonzero(~entering & (depth == 0))
+    return np.asarray(np.stack([t[opens], t[closes]], axis=1).reshape(-1), np.float64)
 
 
 def _fill_missing(depth: F64) -> F64:

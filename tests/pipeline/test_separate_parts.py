@@ -1,0 +1,79 @@
+"""Figures assembled from parts: nested shells, and a piece set apart by a gap in the outline."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+import trimesh
+
+from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
+from autoragdoll.pipeline.refinement import _inside_spans
+from autoragdoll.pipeline.results import PipelineResult
+
+
+def _segment(a: tuple[float, float, float], b: tuple[float, float, float],
+             radius: float) -> trimesh.Trimesh:
+    """A capsule of ``radius`` from a to b (outward normals)."""
+    a_, b_ = np.asarray(a, float), np.asarray(b, float)
+    cap = trimesh.creation.capsule(height=float(np.linalg.norm(b_ - a_)), radius=radius, count=[12, 12])
+    cap.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], b_ - a_))
+    cap.apply_translation(0.5 * (a_ + b_))
+    return cap
+
+
+@cache
+def _run(extra: str) -> PipelineResult:
+    """The humanoid sample, alone or with a part added (a separate body)."""
+    figure = samples.make("humanoid").mesh
+    parts = [figure]
+    if extra == "bone":  # a thin shell nested inside the left arm, as a robot's joint mesh
+        parts.append(_segment((0.25, 1.42, 0.0), (0.68, 1.42, 0.0), 0.015))
+    elif extra == "tip":  # a hand-sized piece beyond the left hand, apart from it by a gap
+        end = float(figure.vertices[:, 0].max())
+        parts.append(trimesh.creation.box(extents=(0.15, 0.1, 0.05)).apply_translation(
+            (end + 0.03 + 0.075, 1.42, 0.0)))
+    mesh = trimesh.util.concatenate(parts)
+    return run_pipeline(MeshSource(mesh.export(file_type="glb"), "glb"),
+                        PipelineOptions(physics_preview=False))
+
+
+@pytest.mark.parametrize(("t", "entering", "spans"), [
+    ([0.0, 1.0, 2.0, 3.0], [True, True, False, False], [0.0, 3.0]),  # nested
+    ([0.0, 1.0, 2.0, 3.0], [True, False, True, False], [0.0, 1.0, 2.0, 3.0]),  # apart
+    ([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], [True, True, False, True, False, False], [0.0, 5.0]),
+    ([0.0, 1.0, 2.0, 3.0], [False, True, False, True], [0.0, 1.0, 2.0, 3.0]),  # flipped
+    ([0.0, 1.0, 2.0], [True, True, False], [0.0, 1.0, 2.0]),  # open shell
+])
+def test_inside_spans_merge_nested_shells(t: list[float], entering: list[bool],
+                                          spans: list[float]) -> None:
+    """Crossings that nest (every exit closes an entry) give the spans inside the body;
+    crossings that do not keep the order pairing."""
+    got = _inside_spans(np.array(t), np.array(entering))
+    assert got.tolist() == spans
+
+
+def test_a_shell_nested_in_an_arm_is_no_second_limb() -> None:
+    """A ray through the arm crosses the arm, the nested shell, the shell and the arm: one
+    limb, not a near and a far one, so the arm keeps its joints and its depth (the arm's
+    axis is at z = 0; the gap between the arm's front and the shell's is 3 cm in front)."""
+    plain, nested = _run(""), _run("bone")
+    assert nested.diagnostics["lifting"]["split_branches"] == 0
+    assert nested.skeleton.names == plain.skeleton.names
+    for name in ("upper_arm_l", "forearm_l", "hand_l"):
+        assert abs(float(nested.skeleton.positions[nested.skeleton.names.index(name)][2])) < 0.01
+
+
+def test_a_fingertip_apart_from_the_hand_extends_the_hand() -> None:
+    """A piece beyond the hand, parted from it by a gap in the outline, hangs from the hand's
+    end, not from the chest by a second chain along the arm."""
+    plain, tipped = _run(""), _run("tip")
+    assert tipped.skeleton.classification == "biped"
+    extra = [n for n in tipped.skeleton.names if n not in plain.skeleton.names]
+    assert len(extra) <= 1, extra
+    parents = dict(zip(tipped.skeleton.names, tipped.skeleton.parents, strict=True))
+    for name in extra:
+        assert tipped.skeleton.names[parents[name]] in ("hand_l", "forearm_l")
