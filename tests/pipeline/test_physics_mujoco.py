@@ -225,3 +225,16 @@ def test_a_millimetre_model_loads_and_steps() -> None:
     mujoco.mj_step(model, data, 200)
     assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.xpos))
     assert float(data.xpos[1:, 1].mean()) < start  # it falls
+
+
+# MuJoCo clamps a time constant below two time steps (refsafe), silently softening contacts
+# and limits; ragdoll.xml's stay clear of that floor by this factor.
+REFSAFE_MARGIN = 1.4
+
+
+@pytest.mark.parametrize("name", SAMPLES)
+def test_contact_time_constant_is_clear_of_mujocos_floor(name: str) -> None:
+    model, _, _ = _model(name)
+    least = REFSAFE_MARGIN * 2.0 * model.opt.timestep
+    assert model.geom_solref[model.geom("floor").id][0] > least
+    assert all(model.jnt_solref[j][0] > least for j in range(model.njnt))
