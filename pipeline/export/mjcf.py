@@ -17,10 +17,11 @@ The root moves on three world slides and a ball (not a free joint, whose one dam
 serve translation and rotation alike), damped by the root body's own linear and angular
 damping. Joint limits are as stiff as contacts (same solref and solimp): a limb resting
 against both a limit and the floor otherwise chatters between the softer limit and the
-stiffer contact. A loop's point constraint is an equality ``connect`` (a ball socket
-without limits) at its pivot, a fixed one an equality ``weld`` holding the bodies'
-relative pose at qpos0 (the bind pose), both as stiff as contacts; their pairs' contacts
-are excluded.
+stiffer contact. Each hinge's friction loss takes the contacts' time constant too (at
+MuJoCo's default of 20 ms a limb held by joint friction creeps under its weight). A loop's
+point constraint is an equality ``connect`` (a ball socket without limits) at its pivot, a
+fixed one an equality ``weld`` holding the bodies' relative pose at qpos0 (the bind pose),
+both as stiff as contacts; their pairs' contacts are excluded.
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ def to_mjcf(doll: Ragdoll, skel: Skeleton) -> bytes:
     ET.SubElement(default, "geom", condim="6", friction=_friction(doll.friction),
                   solref=_v(_contact_solref(doll)),
                   solimp=SOLIMP)
-    ET.SubElement(default, "joint", solreflimit=_v(_contact_solref(doll)), solimplimit=SOLIMP)
+    ET.SubElement(default, "joint", solreflimit=_v(_contact_solref(doll)), solimplimit=SOLIMP,
+                  solreffriction=_v(_contact_solref(doll)))
     world = ET.SubElement(root, "worldbody")
     low, high = doll.vertical_span
     floor_h = low - FLOOR_CLEARANCE * max(high - low, MIN_LENGTH)

@@ -203,6 +203,8 @@ def test_joint_limits_are_as_stiff_as_contacts() -> None:
     for j in hinges:
         assert np.allclose(model.jnt_solref[j], model.geom_solref[floor])
         assert np.allclose(model.jnt_solimp[j][:3], model.geom_solimp[floor][:3])
+        # joint friction holds with the contacts' time constant too
+        assert np.allclose(model.dof_solref[model.jnt_dofadr[j]], model.geom_solref[floor])
 
 
 def test_a_millimetre_model_loads_and_steps() -> None:
@@ -238,3 +240,4 @@ def test_contact_time_constant_is_clear_of_mujocos_floor(name: str) -> None:
     least = REFSAFE_MARGIN * 2.0 * model.opt.timestep
     assert model.geom_solref[model.geom("floor").id][0] > least
     assert all(model.jnt_solref[j][0] > least for j in range(model.njnt))
+    assert all(model.dof_solref[d][0] > least for d in range(model.nv))
