@@ -19,7 +19,7 @@ from typing import Any
 import networkx as nx
 import numpy as np
 
-from autoragdoll.pipeline.geometry import rigged_faces, row_norms
+from autoragdoll.pipeline.geometry import inside_spans, rigged_faces, row_norms
 from autoragdoll.pipeline.results import F64, BoolA, ChordalAxis, CurveSkeleton, Mesh
 
 # Shares of a limb's arc length (root -> tip) where a bend may be taken as its middle joint.
@@ -62,7 +62,7 @@ SHOULDER_INSET = 0.6  # ...no nearer the spine than this many torso half widths
 LEG_PROBE = (0.1, 0.3)  # a leg's upper part (its radius): these shares of the leg
 THIGH_FIT = (0.1, 0.4)  # the thigh's line is fitted to the axis over these shares of the leg
 HIP_ABOVE_CROTCH = 0.5  # hip joints this many thigh radii above the crotch
-HIP_RISE_MAX = 2.0  # a hip joint rises above the axis's leg root by at most this many thigh radii
+HIP_RISE_MAX = 6.0  # a hip joint rises above the axis's leg root by at most this many thigh radii
 
 REQUIRED = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
             "rightUpperLeg", "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm",
@@ -176,7 +176,8 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     lateral = unit(lateral + arm_lat)
     across = unit(np.cross(up, lateral))  # forward up to sign
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
-    crotch = _crotch_height(mesh, legs, float(spine.points[0] @ up), up)
+    crotch = _crotch_height(mesh, legs, float(spine.points[0] @ up),
+                            float(spine.at(SPINE_SHARES[0] * spine.arc[-1]) @ up), up)
     tops = _leg_piece_tops(mesh, legs, float(spine.at(SPINE_SHARES[1] * spine.arc[-1]) @ up), up)
     legs = [_raised_hip(lg, crotch, top, up) for lg, top in zip(legs, tops, strict=True)]
     placed = [_place_leg(lg, verts, heights, up, across, ground, height, leg_r) for lg in legs]
@@ -317,15 +318,32 @@ def _on_shin(limb: LimbPath, knee: F64, ankle: F64, up: F64) -> F64:
     return np.asarray(ankle + shift, np.float64)
 
 
-def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, up: F64) -> float | None:
-    """Height of the torso's underside between the legs: the highest surface crossing of the
-    vertical line midway between the legs' roots below the pelvis node, where the axis's
-    legs part; None when nothing is there."""
+def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: float,
+                   up: F64) -> float | None:
+    """Height of the torso's underside between the legs, on the vertical line midway between
+    the legs' roots: its highest surface crossing below the pelvis node (where the axis's
+    legs part), or, higher, the bottom of its span inside the body that holds ``probe`` (a
+    height inside the torso): where the legs part at a coat's hem, the body goes on inside
+    the coat. None when nothing is there."""
     roots = [lg.after_root() for lg in legs]
     mid = 0.5 * (roots[0].points[0] + roots[1].points[0])
-    hits = _vertical_hits(np.asarray(mesh.vertices, np.float64), rigged_faces(mesh), mid, up)
-    hits = hits[hits <= pelvis_h]
-    return float(hits.max()) if len(hits) else None
+    hits, entering = _vertical_hits(np.asarray(mesh.vertices, np.float64), rigged_faces(mesh),
+                                    mid, up)
+    order = np.argsort(hits, kind="stable")
+    hits, entering = hits[order], entering[order]
+    below = hits[hits <= pelvis_h]
+    crotch = float(below.max()) if len(below) else None
+    tol = 1e-9 * max(1.0, float(np.abs(hits).max(initial=0.0)))
+    again = np.concatenate([[False], (np.diff(hits) <= tol) & (entering[1:] == entering[:-1])])
+    hits, entering = hits[~again], entering[~again]  # a line through a shared edge
+    depth = np.cumsum(np.where(entering, 1, -1))
+    if len(hits) == 0 or depth.min() < 0 or depth[-1] != 0:
+        return crotch  # crossings that do not nest (open or flipped shells)
+    spans = inside_spans(hits, entering).reshape(-1, 2)
+    holding = spans[(spans[:, 0] <= probe) & (spans[:, 1] >= probe)]
+    if len(holding) and (crotch is None or float(holding[0, 0]) > crotch):
+        return float(holding[0, 0])
+    return crotch
 
 
 def _leg_piece_tops(mesh: Mesh, legs: list[LimbPath], below: float, up: F64
@@ -357,10 +375,11 @@ def _leg_piece_tops(mesh: Mesh, legs: list[LimbPath], below: float, up: F64
     return out
 
 
-def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> F64:
-    """Heights where the vertical line through ``through`` crosses the faces."""
+def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> tuple[F64, BoolA]:
+    """Heights where the vertical line through ``through`` crosses the faces, and whether
+    each crossing, going up, enters its face's front (the face looks down)."""
     if len(faces) == 0:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros(0, bool)
     e1 = unit(np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0]))
     e2 = np.cross(up, e1)
     flat = (verts - through) @ np.stack([e1, e2]).T  # (n, 2) horizontal offsets
@@ -375,8 +394,9 @@ def _vertical_hits(verts: F64, faces: np.ndarray, through: F64, up: F64) -> F64:
     inside = ok & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0)
     h = verts @ up
     f = faces[inside]
-    return np.asarray((1.0 - u[inside] - v[inside]) * h[f[:, 0]] + u[inside] * h[f[:, 1]]
-                      + v[inside] * h[f[:, 2]], np.float64)
+    normal = np.cross(verts[f[:, 1]] - verts[f[:, 0]], verts[f[:, 2]] - verts[f[:, 0]])
+    return (np.asarray((1.0 - u[inside] - v[inside]) * h[f[:, 0]] + u[inside] * h[f[:, 1]]
+                       + v[inside] * h[f[:, 2]], np.float64), normal @ up < 0.0)
 
 
 def _straddling(flat: F64, faces: np.ndarray) -> BoolA:
@@ -693,6 +713,13 @@ def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts:
 # ----------------------------------------------------------------------------- assembly
 
 
+def _first_at_height(path: LimbPath, height: float, up: F64) -> int:
+    """Index of the first point of ``path`` at or above ``height`` (its last when none);
+    0 when it starts there."""
+    above = np.flatnonzero(path.points @ up >= height - 1e-12)
+    return int(above[0]) if len(above) else len(path.points) - 1
+
+
 def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: list[_Leg],
               arms: list[LimbPath], forward: F64, up: F64, height: float, ground: float,
               verts: F64, evidence: dict[str, Any],
@@ -701,10 +728,14 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
     pos: dict[str, F64] = {}
     length = float(spine.arc[-1])
     thighs = float(np.mean([lg.thigh @ up for lg in placed]))
-    # the pelvis joint sits between the legs' roots, never below them
-    pos["hips"] = spine.points[0] + max(0.0, thighs - float(spine.points[0] @ up)) * up
-    pos["spine"] = spine.at(SPINE_SHARES[0] * length)
-    pos["chest"] = spine.at(SPINE_SHARES[1] * length)
+    # the pelvis joint sits between the legs' roots, never below them, under the spine's
+    # first point at that height (its points below may lie between legs under a coat)
+    level = max(thighs, float(spine.points[0] @ up))
+    k = _first_at_height(spine, level, up)
+    start = float(spine.arc[k])
+    pos["hips"] = spine.points[k] + (level - float(spine.points[k] @ up)) * up
+    pos["spine"] = spine.at(start + SPINE_SHARES[0] * (length - start))
+    pos["chest"] = spine.at(start + SPINE_SHARES[1] * (length - start))
     pos["neck"] = spine.points[-1]
     rise = float((head.points[-1] - pos["neck"]) @ up)  # the head stands on the neck: a
     pos["head"] = pos["neck"] + HEAD_SHARE * rise * up  # boxy head's leaf may be a corner

@@ -44,6 +44,8 @@ JOIN_WIDTHS = 1.0
 INNER_REACH = 1.0
 ACROSS_SHARES = (0.5, 0.6, 0.7, 0.8, 0.9)
 SMOOTH_ITERATIONS = 4
+# A loop's side under this share of its other side's median width is a strap along a limb.
+STRAP_RATIO = 0.35
 
 
 def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
@@ -314,6 +316,8 @@ def _break_cycles(graph: AxisGraph, boundary: object) -> list[tuple[int, int]]:
             cycle = [e[0] for e in nx.find_cycle(g)]
         except nx.NetworkXNoCycle:
             return cuts
+        if _drop_strap(graph, cycle, boundary):
+            continue
         interior = [n for n in cycle if g.degree(n) == 2] or cycle
         r = node_radius(graph, interior, boundary)
         n = interior[int(np.argmin(r))]
@@ -322,6 +326,26 @@ def _break_cycles(graph: AxisGraph, boundary: object) -> list[tuple[int, int]]:
         g.remove_edge(n, b)
         g.add_edge(twin, b)
         cuts.append((n, twin))
+
+
+def _drop_strap(graph: AxisGraph, cycle: list[int], boundary: object) -> bool:
+    """Remove the thin side of a loop joined to the rest at two nodes, when its median width
+    is under STRAP_RATIO of the other side's: a strap or a flap lying along a limb, parted
+    from it by a slit in the outline, is no second limb and no handle. True if removed."""
+    g = graph.g
+    joins = [i for i, n in enumerate(cycle) if g.degree(n) > 2]
+    if len(joins) != 2:
+        return False
+    i, j = joins
+    sides = [cycle[i + 1:j], cycle[j + 1:] + cycle[:i]]
+    if not all(sides):
+        return False
+    width = [float(np.median(node_radius(graph, side, boundary))) for side in sides]
+    thin = int(np.argmin(width))
+    if width[thin] >= STRAP_RATIO * width[1 - thin]:
+        return False
+    g.remove_nodes_from(sides[thin])
+    return True
 
 
 def _connect_components(graph: AxisGraph) -> int:

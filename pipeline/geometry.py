@@ -199,6 +199,19 @@ def is_watertight(n: int, faces: I64) -> bool:
     return bool(np.all(first == second) and np.all(second[:-1] != first[1:]))
 
 
+def inside_spans(t: F64, entering: BoolA) -> F64:
+    """(2m,) start and end depths of the spans a ray spends inside the body, from its sorted
+    crossings (t) and whether each enters a surface: nested or overlapping shells (a joint
+    inside a robot's arm plate, a body inside its clothes) make one span. Crossings whose
+    sides do not nest (open or flipped shells) pair up in order instead."""
+    depth = np.cumsum(np.where(entering, 1, -1))
+    if len(t) == 0 or depth.min() < 0 or depth[-1] != 0:
+        return t
+    opens = np.flatnonzero(entering & (depth == 1))
+    closes = np.flatnonzero(~entering & (depth == 0))
+    return np.asarray(np.stack([t[opens], t[closes]], axis=1).reshape(-1), np.float64)
+
+
 def triangle_areas(tri: F64) -> F64:
     """Areas (m,) of triangles (m, 3, 3)."""
     a = [tri[:, 1, k] - tri[:, 0, k] for k in range(3)]  # edge vectors, one coordinate at a time

@@ -19,7 +19,7 @@ import shapely
 from scipy.spatial import cKDTree
 
 from autoragdoll.pipeline.errors import DegenerateSkeleton
-from autoragdoll.pipeline.geometry import RigSurface
+from autoragdoll.pipeline.geometry import RigSurface, inside_spans
 from autoragdoll.pipeline.results import (
     F64,
     BoolA,
@@ -34,6 +34,7 @@ from autoragdoll.pipeline.results import (
 STAGE = "refinement"
 SPLIT_SHARE = 0.3  # share of a leaf branch's points seeing two intervals to split it
 GAP_SHARE = 0.15  # a gap must exceed this share of the first interval to count
+THIN_SPAN = 0.25  # spans inside the body shallower than this share of a ray's deepest are skipped
 SECOND_NEIGHBOURS = 4  # the report's four nearest neighbours
 # Concave hull of a branch's second projection: shapely's ratio, the longest hull edge kept as a
 # share of the range between the shortest and longest edge of the points' triangulation
@@ -151,7 +152,7 @@ def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
         starts = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]]))
         stops = np.append(starts[1:], len(ray))
         for i, a, z in zip(ray[starts].tolist(), starts.tolist(), stops.tolist(), strict=True):
-            hits = _inside_spans(*_dedupe(t[a:z], entering[a:z]))
+            hits = _thick_spans(inside_spans(*_dedupe(t[a:z], entering[a:z])))
             if len(hits) < 2:
                 continue
             first[i] = 0.5 * (hits[0] + hits[1])
@@ -163,6 +164,16 @@ def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
                     strict=True))
 
 
+def _thick_spans(hits: F64) -> F64:
+    """The spans (start, end pairs) at least THIN_SPAN as deep as the deepest: a coat's wall
+    or a limb grazed at its edge in front of the body is no body to lift a point into."""
+    if len(hits) < 4 or len(hits) % 2:
+        return hits
+    spans = hits.reshape(-1, 2)
+    depth = spans[:, 1] - spans[:, 0]
+    return np.asarray(spans[depth >= THIN_SPAN * depth.max()].reshape(-1), np.float64)
+
+
 def _dedupe(t: F64, entering: BoolA, eps: float = 1e-9) -> tuple[F64, BoolA]:
     """Drop repeated hits (a ray through a shared edge hits both faces)."""
     if len(t) < 2:
@@ -170,19 +181,6 @@ def _dedupe(t: F64, entering: BoolA, eps: float = 1e-9) -> tuple[F64, BoolA]:
     scale = max(float(abs(t).max()), 1.0)
     keep = np.concatenate([[True], np.diff(t) > eps * scale])
     return np.asarray(t[keep], np.float64), entering[keep]
-
-
-def _inside_spans(t: F64, entering: BoolA) -> F64:
-    """(2m,) start and end depths of the spans a ray spends inside the body, from its sorted
-    crossings (t) and whether each enters a surface: nested or overlapping shells (a joint
-    inside a robot's arm plate, a body inside its clothes) make one span. Crossings whose
-    sides do not nest (open or flipped shells) pair up in order instead."""
-    depth = np.cumsum(np.where(entering, 1, -1))
-    if len(t) == 0 or depth.min() < 0 or depth[-1] != 0:
-        return t
-    opens = np.flatnonzero(entering & (depth == 1))
-    closes = np.flatnonzero(~entering & (depth == 0))
-    return np.asarray(np.stack([t[opens], t[closes]], axis=1).reshape(-1), np.float64)
 
 
 def _fill_missing(depth: F64) -> F64:

@@ -9,9 +9,9 @@ import pytest
 import trimesh
 
 from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.geometry import inside_spans
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
-from autoragdoll.pipeline.refinement import _inside_spans
 from autoragdoll.pipeline.results import PipelineResult
 
 
@@ -32,6 +32,16 @@ def _run(extra: str) -> PipelineResult:
     parts = [figure]
     if extra == "bone":  # a thin shell nested inside the left arm, as a robot's joint mesh
         parts.append(_segment((0.25, 1.42, 0.0), (0.68, 1.42, 0.0), 0.015))
+    elif extra == "coat":  # a coat: a thin-walled tube from the chest to mid-thigh
+        coat = trimesh.creation.annulus(r_min=0.24, r_max=0.26, height=0.7, sections=48)
+        coat.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+        parts.append(coat.apply_translation([0.0, 0.95, 0.0]))
+    elif extra == "strap":  # a thin strap along the left arm's top, a slit apart from it
+        ry = 1.47 + 0.045 + 0.0075  # the arm's top, the slit, half the strap
+        strap = trimesh.creation.box(extents=(0.40, 0.015, 0.06)).apply_translation((0.47, ry, 0.0))
+        posts = [trimesh.creation.box(extents=(0.03, ry - 1.40, 0.04)).apply_translation(
+            (x, 0.5 * (ry + 1.40), 0.0)) for x in (0.285, 0.655)]
+        parts = [trimesh.boolean.union([figure, strap, *posts], engine="manifold")]
     elif extra == "tip":  # a hand-sized piece beyond the left hand, apart from it by a gap
         end = float(figure.vertices[:, 0].max())
         parts.append(trimesh.creation.box(extents=(0.15, 0.1, 0.05)).apply_translation(
@@ -52,7 +62,7 @@ def test_inside_spans_merge_nested_shells(t: list[float], entering: list[bool],
                                           spans: list[float]) -> None:
     """Crossings that nest (every exit closes an entry) give the spans inside the body;
     crossings that do not keep the order pairing."""
-    got = _inside_spans(np.array(t), np.array(entering))
+    got = inside_spans(np.array(t), np.array(entering))
     assert got.tolist() == spans
 
 
@@ -77,3 +87,30 @@ def test_a_fingertip_apart_from_the_hand_extends_the_hand() -> None:
     parents = dict(zip(tipped.skeleton.names, tipped.skeleton.parents, strict=True))
     for name in extra:
         assert tipped.skeleton.names[parents[name]] in ("hand_l", "forearm_l")
+
+
+def test_legs_parting_at_a_coats_hem_keep_their_hips_in_the_pelvis() -> None:
+    """The outline's legs part at the coat's hem (0.6 m), far below the body's crotch
+    (about 0.85 m): the hip joints still sit at the figure's hips (0.90 m), the pelvis joint
+    between them inside the body (not on the coat's wall), the spine evenly above it."""
+    res = _run("coat")
+    truth = samples.make("humanoid").joints
+    sk = res.skeleton
+    at = {n: sk.positions[i] for i, n in enumerate(sk.names)}
+    assert sk.classification == "biped"
+    for ours, true in (("thigh_l", "hip_l"), ("thigh_r", "hip_r")):
+        assert np.linalg.norm(at[ours] - np.asarray(truth[true])) < 0.03, ours
+    assert abs(float(at["pelvis"][2])) < 0.05 and at["pelvis"][1] >= at["thigh_l"][1] - 1e-9
+    gaps = [float(np.linalg.norm(at[a] - at[b])) for a, b in
+            (("pelvis", "spine"), ("spine", "chest"), ("chest", "neck"))]
+    assert max(gaps) < 1.2 * min(gaps), gaps
+
+
+def test_a_strap_along_an_arm_is_no_limb_and_no_handle() -> None:
+    """A strap fastened to the arm at both ends, a slit apart from it along its length: the
+    outline's loop around the slit is one limb with its thin side dropped, so no extra chain
+    and no loop."""
+    plain, strapped = _run(""), _run("strap")
+    assert strapped.skeleton.classification == "biped"
+    assert strapped.diagnostics["axis"]["cycles_cut"] == 0
+    assert set(strapped.skeleton.names) <= set(plain.skeleton.names), strapped.skeleton.names
