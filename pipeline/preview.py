@@ -11,9 +11,9 @@ rigged.glb), and a joint with neither stays at bind pose.
 The preview runs ragdoll.xml with its noslip passes off (PREVIEW_NOSLIP_ITERATIONS). Those
 passes stop the slow creep of resting contacts, which matters to a long simulation in an
 engine but not to a 3 s picture, and they are most of the step's cost: on the octopus
-sample the drop takes 0.32 s of CPU with them and 0.13 s without (1.2-6.4x, median 2.2x,
-on the dev models), and its end pose moves by 0.7% of the model's height. Where a landing
-is chaotic the end pose moves more (a median 3.7% of the height over the dev models), as
+sample the drop takes 0.29 s of CPU with them and 0.11 s without (1.4-6.2x, median 2.2x,
+on the dev models), and its end pose moves by 0.1% of the model's height. Where a landing
+is chaotic the end pose moves more (a median 2.9% of the height over the dev models), as
 with any change to the step.
 """
 
