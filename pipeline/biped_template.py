@@ -233,7 +233,9 @@ def limb_path(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> LimbPath:
 def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbPath, head: LimbPath,
           legs: list[LimbPath], up: F64, height: float) -> list[LimbPath] | None:
     """The longest limb on each side hanging from the spine above the pelvis (the chest, or
-    lower for arms held down, whose axis meets the torso's low) or the neck."""
+    lower for arms held down, whose axis meets the torso's low) or the neck, to its node
+    farthest from where it hangs (not the farthest along the axis: a strap fastened at the
+    hand and lying back along the arm is longer that way)."""
     used = set(spine.nodes) | set(head.nodes) | {n for lg in legs for n in lg.nodes}
     lateral = horizontal(legs[0].points[-1] - legs[1].points[-1], up)
     cands: list[tuple[float, LimbPath]] = []
@@ -246,7 +248,7 @@ def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbP
             sub = g.subgraph(_side_component(g, b, nb)).copy()
             sub.add_edge(b, nb, **g.edges[b, nb])
             dist = nx.single_source_dijkstra_path_length(sub, b, weight="length")
-            tip = max(dist, key=lambda n: (dist[n], -n))
+            tip = max(dist, key=lambda n: (_reach(curve, b, n), -n))
             p = limb_path(g, curve, b, tip)
             if p.arc[-1] >= MIN_ARM * height:
                 cands.append((float(p.arc[-1]), p))
@@ -259,6 +261,11 @@ def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbP
     if len(best) < 2:
         return None
     return [best[True][1], best[False][1]]
+
+
+def _reach(curve: CurveSkeleton, a: int, b: int) -> float:
+    """Straight distance between two curve nodes."""
+    return float(np.linalg.norm(np.asarray(curve.nodes[b]) - np.asarray(curve.nodes[a])))
 
 
 def _side_component(g: nx.Graph, base: int, first: int) -> set[int]:

@@ -42,6 +42,12 @@ def _run(extra: str) -> PipelineResult:
         posts = [trimesh.creation.box(extents=(0.03, ry - 1.40, 0.04)).apply_translation(
             (x, 0.5 * (ry + 1.40), 0.0)) for x in (0.285, 0.655)]
         parts = [trimesh.boolean.union([figure, strap, *posts], engine="manifold")]
+    elif extra == "flap":  # the same strap fastened at the hand end only
+        ry = 1.47 + 0.045 + 0.0075
+        strap = trimesh.creation.box(extents=(0.40, 0.015, 0.06)).apply_translation((0.47, ry, 0.0))
+        post = trimesh.creation.box(extents=(0.03, ry - 1.40, 0.04)).apply_translation(
+            (0.655, 0.5 * (ry + 1.40), 0.0))
+        parts = [trimesh.boolean.union([figure, strap, post], engine="manifold")]
     elif extra == "tip":  # a hand-sized piece beyond the left hand, apart from it by a gap
         end = float(figure.vertices[:, 0].max())
         parts.append(trimesh.creation.box(extents=(0.15, 0.1, 0.05)).apply_translation(
@@ -114,3 +120,13 @@ def test_a_strap_along_an_arm_is_no_limb_and_no_handle() -> None:
     assert strapped.skeleton.classification == "biped"
     assert strapped.diagnostics["axis"]["cycles_cut"] == 0
     assert set(strapped.skeleton.names) <= set(plain.skeleton.names), strapped.skeleton.names
+
+
+def test_an_arm_ends_at_its_hand_not_at_a_flap_lying_back_along_it() -> None:
+    """A flap fastened at the hand and lying back along the arm is the longest way out along
+    the axis; the arm still runs to the hand, the point farthest from the shoulder."""
+    plain, flapped = _run(""), _run("flap")
+    hands = [plain.skeleton.positions[plain.skeleton.names.index(n)] for n in ("hand_l", "hand_r")]
+    for name in ("hand_l", "hand_r"):
+        p = flapped.skeleton.positions[flapped.skeleton.names.index(name)]
+        assert min(float(np.linalg.norm(p - h)) for h in hands) < 0.1, name
