@@ -162,11 +162,12 @@ def _single_joint(n: int, root: int) -> SkinWeights:
 
 
 def _nearest_bones(points: F64, a: F64, b: F64, k: int) -> tuple[I64, F64, F64]:
-    """The k nearest bones of each point, sorted by distance: ids, distances, closest points."""
+    """The k nearest bones of each point, sorted by distance: ids, distances, and the
+    parameter along its bone of each one's closest point (see :func:`_closest`)."""
     p = len(points)
     ids = np.empty((p, k), dtype=np.int64)
     dist = np.empty((p, k), dtype=np.float64)
-    near = np.empty((p, k, 3), dtype=np.float64)
+    along = np.empty((p, k), dtype=np.float64)
     for lo in range(0, p, DISTANCE_CHUNK):
         hi = min(lo + DISTANCE_CHUNK, p)
         d, t = segment_params(points[lo:hi], a, b)
@@ -176,8 +177,14 @@ def _nearest_bones(points: F64, a: F64, b: F64, k: int) -> tuple[I64, F64, F64]:
         sel = np.take_along_axis(part, order, axis=1)
         ids[lo:hi] = sel
         dist[lo:hi] = np.take_along_axis(d, sel, axis=1)
-        near[lo:hi] = a[sel] + np.take_along_axis(t, sel, axis=1)[..., None] * (b - a)[sel]
-    return ids, dist, near
+        along[lo:hi] = np.take_along_axis(t, sel, axis=1)
+    return ids, dist, along
+
+
+def _closest(a: F64, b: F64, bone: I64, along: F64) -> F64:
+    """(r, 3) points at parameters ``along`` (r,) on bones ``bone`` (r,) from a to b."""
+    out: F64 = a[bone] + along[:, None] * (b - a)[bone]
+    return out
 
 
 def _visible(surface: RigSurface, origins: F64, targets: F64, eps: float) -> BoolA:
@@ -195,15 +202,15 @@ def _visible(surface: RigSurface, origins: F64, targets: F64, eps: float) -> Boo
     return out
 
 
-def _visibility(surface: RigSurface, verts: F64, dist: F64, near: F64, eps: float, dmin: float
-                ) -> BoolA:
+def _visibility(surface: RigSurface, verts: F64, dist: F64, ids: I64, along: F64, a: F64,
+                b: F64, eps: float, dmin: float) -> BoolA:
     """(p, k) visibility of each candidate bone's closest point, nearest candidates first.
 
     Candidate c is tested only where no nearer candidate is seen or where it ties with the
     nearest seen one (the only candidates :func:`_heat_sources` reads); the others stay
     False, which is what they would be read as.
     """
-    p, k = near.shape[:2]
+    p, k = dist.shape
     vis = np.zeros((p, k), dtype=bool)
     best = np.full(p, np.inf)
     for c in range(k):
@@ -211,7 +218,7 @@ def _visibility(surface: RigSurface, verts: F64, dist: F64, near: F64, eps: floa
                                                      + dmin * TIE_RTOL))
         if len(need) == 0:
             break
-        seen = _visible(surface, verts[need], near[need, c], eps)
+        seen = _visible(surface, verts[need], _closest(a, b, ids[need, c], along[need, c]), eps)
         vis[need, c] = seen
         hit = need[seen]
         best[hit] = np.minimum(best[hit], dist[hit, c])
@@ -303,16 +310,16 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     diag = model_size(mesh.vertices)
     dmin = MIN_DISTANCE_REL * diag
     k = min(CANDIDATE_BONES, len(a))
-    ids, dist, near = _nearest_bones(verts, a, b, k)
+    ids, dist, along = _nearest_bones(verts, a, b, k)
     report(0.15)
-    visible = _visibility(surface, verts, dist, near, RAY_EPS_REL * diag, dmin)
+    visible = _visibility(surface, verts, dist, ids, along, a, b, RAY_EPS_REL * diag, dmin)
     report(0.45)
     component = np.asarray(mesh.component, dtype=np.int64)[kept]
     visible = _blind_components_see_all(visible, component)
     stiffness, area = cotangent_stiffness(verts, faces)
     visible[stiffness.diagonal() <= 0.0] = True  # no neighbour to take weights from
     heat, target = _heat_sources(dist, ids, visible, bone_driver, n_drivers, dmin)
-    del ids, dist, near, visible
+    del ids, dist, along, visible
     area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), TINY))
     system = (stiffness + sp.diags(area * heat)).tocsr()
     del stiffness

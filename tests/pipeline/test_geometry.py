@@ -119,10 +119,11 @@ def test_nearest_first_visibility_gives_the_full_tests_heat(figure: trimesh.Trim
     rng = np.random.default_rng(4)
     a = v.mean(axis=0) + rng.normal(scale=0.2, size=(9, 3))
     b = a + rng.normal(scale=0.3, size=(9, 3))
-    ids, dist, near = skinning._nearest_bones(v, a, b, 4)
+    ids, dist, along = skinning._nearest_bones(v, a, b, 4)
     eps, dmin = 1e-4, 1e-5
-    full = skinning._visible(fast, np.repeat(v, 4, axis=0), near.reshape(-1, 3), eps).reshape(-1, 4)
-    lazy = skinning._visibility(fast, v, dist, near, eps, dmin)
+    near = skinning._closest(a, b, ids.ravel(), along.ravel())
+    full = skinning._visible(fast, np.repeat(v, 4, axis=0), near, eps).reshape(-1, 4)
+    lazy = skinning._visibility(fast, v, dist, ids, along, a, b, eps, dmin)
     driver = np.arange(9) % 5
     for x, y in zip(skinning._heat_sources(dist, ids, full, driver, 5, dmin),
                     skinning._heat_sources(dist, ids, lazy, driver, 5, dmin), strict=True):
