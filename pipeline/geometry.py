@@ -342,12 +342,8 @@ class RigSurface:
         """A ray index over the given faces of ``mesh`` (any subset of its faces)."""
         tm = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), faces, process=False)
         backend = "embree" if embree_available() else "grid"
-        if backend == "embree":
-            from trimesh.ray import ray_pyembree
-
-            tm.ray = ray_pyembree.RayMeshIntersector(tm)
-        else:
-            tm.ray = GridRays(tm)  # type: ignore[assignment]  # trimesh's intersector interface
+        # trimesh's intersector interface
+        tm.ray = EmbreeRays(tm) if backend == "embree" else GridRays(tm)  # type: ignore[assignment]
         return RigSurface(mesh=tm, size=model_size(mesh.vertices), backend=backend)
 
     @property
@@ -384,13 +380,8 @@ class RigSurface:
         """(r,) True where the segment start + [0, reach] * direction (unit) crosses the surface."""
         if self.empty or len(start) == 0:
             return np.zeros(len(start), bool)
-        ray = self.mesh.ray
-        if isinstance(ray, GridRays):
-            return ray.occluded(start, direction, reach)
-        wrap = ray._scene  # trimesh's scaled Embree scene: the same BVH, any-hit query
-        hit = wrap.run(start, direction, dists=np.asarray(reach * wrap.scale, np.float32),
-                       query="OCCLUDED")
-        return np.asarray(hit) >= 0
+        ray: EmbreeRays | GridRays = self.mesh.ray  # type: ignore[assignment]
+        return ray.occluded(start, direction, reach)
 
     def contains(self, points: F64) -> BoolA:
         """(p,) True for points inside the rigged surface, by ray parity.
@@ -422,6 +413,134 @@ class RigSurface:
             pending = pending[~settled]
         out[pending] = votes[pending] > 0
         return out
+
+
+RAY_OFFSET_FACTOR = 1e-6  # trimesh's Embree step past a hit face, share of the mesh scale
+RAY_OFFSET_FLOOR = 1e-8  # ...and its least step
+RAY_MAX_HITS = 100  # trimesh's most hits along one ray
+
+
+class EmbreeRays:
+    """trimesh's Embree ray queries (``ray_pyembree.RayMeshIntersector``), the same answers
+    by the same arithmetic: the same scaled float32 scene, first hits, multiple-hit stepping
+    and hit points; built from the faces' corners without trimesh's (m, 3, 3) triangles or
+    its cache checks (a hash of the mesh arrays on every query), and with an any-hit
+    :meth:`occluded` query on the same scene. The face normals it makes are handed to the
+    mesh (trimesh's own values), as trimesh's intersector leaves them cached there."""
+
+    def __init__(self, tm: trimesh.Trimesh) -> None:
+        self.mesh = tm
+        self._scene: Any = None
+        self._origin = np.zeros(3)
+        self._scale = 1.0
+        self._size = 1.0
+        self._normals: F64 | None = None
+
+    def _built(self) -> Any:
+        """The Embree scene, built on the first query."""
+        if self._scene is None:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            verts = np.asarray(self.mesh.vertices, np.float64)
+            faces = np.asarray(self.mesh.faces, np.int64)
+            self._size = _trimesh_scale(verts, faces)
+            self._scale = 100.0 / self._size
+            self._origin = bounds(verts)[0]
+            scaled = verts - self._origin
+            scaled *= self._scale
+            scene = rtcore_scene.EmbreeScene()
+            # float64 coordinates: the scene stores each as float32, as astype rounds it
+            TriangleMesh(scene=scene, vertices=scaled, indices=faces.astype(np.int32))
+            self._scene = scene
+        return self._scene
+
+    def _run(self, origins: F64, directions: F64, **kwargs: Any) -> Any:
+        """The scene's query on rays in the mesh's frame (trimesh's scaling)."""
+        scene = self._built()
+        scaled = (np.array(origins, dtype=np.float64) - self._origin) * self._scale
+        return scene.run(scaled.astype(np.float32), directions.astype(np.float32), **kwargs)
+
+    def _face_normals(self) -> F64:
+        """trimesh's face_normals: unit cross products (v1 - v0) x (v2 - v1), 0 when degenerate."""
+        if self._normals is None:
+            verts = np.asarray(self.mesh.vertices, np.float64)
+            faces = np.asarray(self.mesh.faces, np.int64)
+            corner = [[np.ascontiguousarray(verts[:, k])[faces[:, c]] for k in range(3)]
+                      for c in range(3)]
+            a = [corner[1][k] - corner[0][k] for k in range(3)]
+            b = [corner[2][k] - corner[1][k] for k in range(3)]
+            cross = np.empty((len(faces), 3))
+            cross[:, 0] = a[1] * b[2] - a[2] * b[1]
+            cross[:, 1] = a[2] * b[0] - a[0] * b[2]
+            cross[:, 2] = a[0] * b[1] - a[1] * b[0]
+            unit, valid = trimesh.util.unitize(cross, check_valid=True)
+            if valid.all():
+                self._normals = np.asarray(unit, np.float64)
+            else:
+                self._normals = np.zeros((len(faces), 3))
+                self._normals[valid] = unit
+            self.mesh.face_normals = self._normals  # trimesh's own values, for later askers
+        return self._normals
+
+    def intersects_location(self, ray_origins: Any, ray_directions: Any,
+                            multiple_hits: bool = True, **_: Any) -> tuple[F64, I64, I64]:
+        """trimesh's interface: (hit points (h, 3), ray index (h,), triangle index (h,))."""
+        origins = np.array(ray_origins, dtype=np.float64)
+        directions = trimesh.util.unitize(np.array(ray_directions, dtype=np.float64))
+        self._built()
+        base = max(RAY_OFFSET_FLOOR, self._size * RAY_OFFSET_FACTOR)
+        offsets = directions * base
+        normals = self._face_normals()
+        verts = np.asarray(self.mesh.vertices, np.float64)
+        first = np.asarray(self.mesh.faces, np.int64)[:, 0]
+        tris, rays, points = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros((0, 3))]
+        last = np.full(len(origins), -1, dtype=np.int64)
+        live = np.arange(len(origins))
+        for _depth in range(RAY_MAX_HITS):
+            query = self._run(origins[live], directions[live])
+            hit = query != -1
+            if not hit.any():
+                break
+            hit_rays, hit_tris = live[hit], query[hit]
+            dupe = last[hit_rays] == hit_tris  # stuck on the face it hit last
+            last[hit_rays] = hit_tris
+            ok_rays, ok_tris, dupe_rays = hit_rays[~dupe], hit_tris[~dupe], hit_rays[dupe]
+            landed, valid = trimesh.intersections.planes_lines(
+                plane_origins=verts[first[ok_tris]], plane_normals=normals[ok_tris],
+                line_origins=origins[ok_rays], line_directions=directions[ok_rays])
+            ok_rays, ok_tris = ok_rays[valid], ok_tris[valid]
+            points.append(landed)
+            tris.append(ok_tris)
+            rays.append(ok_rays)
+            if not multiple_hits:
+                break
+            origins[ok_rays] = landed + offsets[ok_rays]
+            offsets[ok_rays] = directions[ok_rays] * base
+            offsets[dupe_rays] *= 2.0
+            origins[dupe_rays] += offsets[dupe_rays]
+            live = np.concatenate([ok_rays, dupe_rays])
+        return (np.concatenate(points), np.asarray(np.concatenate(rays), np.int64),
+                np.asarray(np.concatenate(tris), np.int64))
+
+    def occluded(self, start: F64, direction: F64, reach: F64) -> BoolA:
+        """(r,) True where a unit ray meets a face within ``reach`` (any-hit query)."""
+        self._built()
+        hit = self._run(start, direction, dists=np.asarray(reach * self._scale, np.float32),
+                        query="OCCLUDED")
+        return np.asarray(hit) >= 0
+
+
+def _trimesh_scale(verts: F64, faces: I64) -> float:
+    """trimesh's ``scale`` of a mesh: its referenced vertices' bounding-box diagonal (1.0
+    when that is below trimesh's zero)."""
+    referenced = np.zeros(len(verts), dtype=bool)
+    referenced[faces] = True
+    if not referenced.any():
+        return 1.0
+    lo, hi = bounds(verts[referenced])
+    scale = float(((hi - lo) ** 2).sum() ** 0.5)
+    return scale if scale >= trimesh.tol.zero else 1.0
 
 
 # ray directions of the parity test, tried in turn (the first is trimesh's default)

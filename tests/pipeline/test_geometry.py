@@ -58,12 +58,10 @@ def test_surface_samples_are_seeded_area_uniform_and_on_their_faces(figure: trim
 
 def _surfaces(figure: trimesh.Trimesh) -> tuple[geometry.RigSurface, geometry.RigSurface]:
     pytest.importorskip("embreex")
-    from trimesh.ray import ray_pyembree
-
     grid = trimesh.Trimesh(figure.vertices, figure.faces, process=False)
     grid.ray = geometry.GridRays(grid)
     fast = trimesh.Trimesh(figure.vertices, figure.faces, process=False)
-    fast.ray = ray_pyembree.RayMeshIntersector(fast)
+    fast.ray = geometry.EmbreeRays(fast)
     size = geometry.model_size(figure.vertices)
     return (geometry.RigSurface(grid, size, "grid"), geometry.RigSurface(fast, size, "embree"))
 
@@ -98,6 +96,29 @@ def test_grid_backend_answers_as_embree(figure: trimesh.Trimesh) -> None:
     common, ig, jf = np.intersect1d(ray_g, ray_f, return_indices=True)
     assert len(common) >= 0.99 * len(ray_f)
     assert np.abs(hit_g[ig] - hit_f[jf]).max() < 1e-4
+
+
+def test_embree_rays_answer_as_trimesh_intersector(figure: trimesh.Trimesh) -> None:
+    """EmbreeRays gives trimesh's RayMeshIntersector's hits bit for bit (a slanted face
+    left degenerate, rays through the whole figure), and its any-hit query agrees."""
+    pytest.importorskip("embreex")
+    from trimesh.ray import ray_pyembree
+
+    v = np.asarray(figure.vertices, np.float64)
+    f = np.asarray(figure.faces, np.int64).copy()
+    f[5] = [f[5, 0], f[5, 0], f[5, 1]]  # a face without area: no normal, its hits dropped
+    ours = geometry.EmbreeRays(trimesh.Trimesh(v, f, process=False))
+    theirs = ray_pyembree.RayMeshIntersector(trimesh.Trimesh(v, f, process=False))
+    start, d, reach = _segments(figure, 3000)
+    for multiple in (True, False):
+        got = ours.intersects_location(start, 3.0 * d, multiple_hits=multiple)
+        want = theirs.intersects_location(start, 3.0 * d, multiple_hits=multiple)
+        assert len(got[0]) > 1000
+        for x, y in zip(got, want, strict=True):
+            assert x.dtype.kind == y.dtype.kind and np.array_equal(x, y)
+    wrap = theirs._scene
+    want = wrap.run(start, d, dists=np.asarray(reach * wrap.scale, np.float32), query="OCCLUDED")
+    assert np.array_equal(ours.occluded(start, d, reach), np.asarray(want) >= 0)
 
 
 def test_grid_answers_do_not_depend_on_batch_size(figure: trimesh.Trimesh,
