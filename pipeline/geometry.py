@@ -171,15 +171,21 @@ def thickness_share(points: F64) -> float:
 
 
 def rigged_faces(mesh: Mesh) -> I64:
-    """(m, 3) int64 faces whose three vertices are all rigged, in the mesh's numbering."""
+    """(m, 3) int64 faces whose three vertices are all rigged, in the mesh's numbering
+    (the mesh's own faces when every vertex is rigged)."""
     f = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
-    keep = all_marked(np.asarray(mesh.rig_mask, bool), f) if len(f) else np.zeros(0, bool)
+    rig = np.asarray(mesh.rig_mask, bool)
+    if rig.all():  # every face (no copy)
+        return f
+    keep = all_marked(rig, f) if len(f) else np.zeros(0, bool)
     return np.asarray(f[keep], np.int64)
 
 
 def submesh(faces: I64, keep: BoolA) -> tuple[I64, I64]:
     """Faces with every corner kept, renumbered into the kept vertices; and the kept ids."""
     kept = np.flatnonzero(keep)
+    if len(kept) == len(keep):  # every vertex: the faces as they are
+        return faces, kept
     remap = np.full(len(keep), -1, dtype=np.int64)
     remap[kept] = np.arange(len(kept))
     sub = faces[all_marked(keep, faces)]
