@@ -64,7 +64,9 @@ from autoragdoll.pipeline.geometry import (
     RAY_EPS_REL,
     TINY,
     RigSurface,
+    bounds,
     model_size,
+    row_norms,
     segment_params,
     submesh,
 )
@@ -190,7 +192,7 @@ def _closest(a: F64, b: F64, bone: I64, along: F64) -> F64:
 def _visible(surface: RigSurface, origins: F64, targets: F64, eps: float) -> BoolA:
     """(r,) True where the segment origin -> target does not cross the surface."""
     delta = targets - origins
-    length = np.linalg.norm(delta, axis=1)
+    length = row_norms(delta)
     out = np.ones(len(origins), dtype=bool)
     idx = np.flatnonzero(length > 2.0 * eps)
     if len(idx) == 0:
@@ -306,7 +308,8 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
                   surface: RigSurface, report: Progress) -> F64:
     """Dense (r, j) diffused weights of the rigged vertices."""
     faces, kept = submesh(np.asarray(mesh.faces, dtype=np.int64), rig)
-    verts = np.asarray(mesh.vertices, dtype=np.float64)[kept]
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    verts = verts if len(kept) == len(verts) else verts[kept]
     diag = model_size(mesh.vertices)
     dmin = MIN_DISTANCE_REL * diag
     k = min(CANDIDATE_BONES, len(a))
@@ -345,7 +348,7 @@ def _clusters(verts: F64, edges: I64, area: F64, alone: BoolA, target: int) -> I
     """
     n = len(verts)
     cell = max(float(np.sqrt(CELL_AREA_FACTOR * area.sum() / max(target, 1))), TINY)
-    key = np.floor((verts - verts.min(axis=0)) / cell).astype(np.int64)
+    key = np.floor((verts - bounds(verts)[0]) / cell).astype(np.int64)
     flat = (key[:, 0] * (key[:, 1].max() + 1) + key[:, 1]) * (key[:, 2].max() + 1) + key[:, 2]
     inner = edges[(flat[edges[:, 0]] == flat[edges[:, 1]]) & ~alone[edges[:, 0]]
                   & ~alone[edges[:, 1]]]
