@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from numpy.typing import NDArray
 
 from autoragdoll.pipeline.results import F64, I64, BoolA, Mesh
 
@@ -79,6 +80,29 @@ def row_norms(v: F64) -> F64:
     """np.linalg.norm(v, axis=1) of (n, 3) v: the same sums in the same order."""
     x, y, z = v[:, 0], v[:, 1], v[:, 2]
     return np.asarray(np.sqrt(x * x + y * y + z * z), np.float64)
+
+
+NARROW_ROWS = 8  # numpy sums a row shorter than this left to right (pairwise from 8 on)
+
+
+def row_sums(v: NDArray[Any]) -> NDArray[Any]:
+    """v.sum(axis=1) of a (n, k) array: the same numbers (a row of fewer than NARROW_ROWS
+    summed left to right, as numpy does), one column at a time; numpy's own for wider rows."""
+    if v.ndim != 2 or not 0 < v.shape[1] < NARROW_ROWS or v.dtype == np.bool_:
+        return np.asarray(v.sum(axis=1))
+    out = v[:, 0].copy()
+    for k in range(1, v.shape[1]):
+        out += v[:, k]
+    return out
+
+
+def row_mins(v: F64) -> F64:
+    """v.min(axis=1) of a (n, k) float array with k >= 1, one column at a time (a minimum
+    is exact in any order)."""
+    out = v[:, 0].copy()
+    for k in range(1, v.shape[1]):
+        np.minimum(out, v[:, k], out=out)
+    return out
 
 
 def rows_all(b: BoolA) -> BoolA:

@@ -66,7 +66,9 @@ from autoragdoll.pipeline.geometry import (
     RigSurface,
     bounds,
     model_size,
+    row_mins,
     row_norms,
+    row_sums,
     segment_params,
     submesh,
 )
@@ -232,10 +234,10 @@ def _heat_sources(
 ) -> tuple[F64, F64]:
     """H (p,) and p (p, j): heat and joint share of the nearest visible bones (ties split)."""
     masked = np.where(visible, dist, np.inf)
-    best = masked.min(axis=1)
+    best = row_mins(masked)
     seen = np.isfinite(best)
     tie = visible & (masked <= best[:, None] * (1.0 + TIE_RTOL) + dmin * TIE_RTOL)
-    share = tie / np.maximum(tie.sum(axis=1, keepdims=True), 1)
+    share = tie / np.maximum(row_sums(tie.astype(np.int64)), 1)[:, None]
     # summed in order like np.add.at, over the tied candidates only (the rest add 0)
     row, col = np.nonzero(tie)
     cell = row * n_drivers + bone_driver[ids[row, col]]
@@ -546,7 +548,7 @@ def _prune(dense: F64, max_influences: int) -> tuple[I64, F64]:
     clean = np.where(np.isfinite(dense), np.clip(dense, 0.0, None), 0.0)
     top, w = _largest(clean, k)
     w = np.where(w >= MIN_WEIGHT * w[:, :1], w, 0.0)
-    total = w.sum(axis=1, keepdims=True)
+    total = row_sums(w)[:, None]
     lost = total[:, 0] <= 0.0
     w[lost, 0], total[lost] = 1.0, 1.0
     w = w / total

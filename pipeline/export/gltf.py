@@ -304,7 +304,7 @@ def float32_weights(joints: NDArray[np.int64], weights: F64) -> tuple[NDArray[np
     """Slots sorted by decreasing weight, weights renormalised in float32 so that each row's
     float32 sum (in slot order) is exactly 1; unused slots get joint 0."""
     w = np.clip(np.asarray(weights, np.float64), 0.0, None)
-    total = w.sum(axis=1, keepdims=True)
+    total = geometry.row_sums(w)[:, None]
     w = np.where(total > 0.0, w / np.where(total > 0.0, total, 1.0), 0.0)
     w[total[:, 0] <= 0.0, 0] = 1.0
     order = np.argsort(-w, axis=1, kind="stable")
@@ -312,12 +312,23 @@ def float32_weights(joints: NDArray[np.int64], weights: F64) -> tuple[NDArray[np
     j = np.where(w > 0.0, np.take_along_axis(np.asarray(joints, np.int64), order, axis=1), 0)
     w32 = w.astype(np.float32)
     rows = np.arange(len(w32))
-    last = (w32 > 0).sum(axis=1) - 1  # the smallest non-zero weight takes the residual
-    before = np.cumsum(w32, axis=1, dtype=np.float32)  # sequential float32 partial sums
+    # the smallest non-zero weight takes the residual
+    last = geometry.row_sums((w32 > 0).astype(np.int64)) - 1
+    before = _partial_sums(w32)  # sequential float32 partial sums
     prev = np.where(last > 0, before[rows, np.maximum(last - 1, 0)], np.float32(0.0))
     # 1 - prev is exact for prev >= 0.5 (Sterbenz), which holds as the slots are sorted
     w32[rows, last] = np.maximum(np.float32(1.0) - prev, np.float32(0.0))
     return j, w32
+
+
+def _partial_sums(w: NDArray[np.float32]) -> NDArray[np.float32]:
+    """np.cumsum(w, axis=1, dtype=np.float32) of a (n, k) float32 array, one column at a time
+    (the same sequential float32 sums)."""
+    out = np.empty_like(w)
+    out[:, 0] = w[:, 0]
+    for k in range(1, w.shape[1]):
+        np.add(out[:, k - 1], w[:, k], out=out[:, k])
+    return out
 
 
 def _unit_normals(normals: F64, rot: F64) -> NDArray[np.float32]:

@@ -42,6 +42,23 @@ def test_segment_distances_match_a_dense_search() -> None:
     assert np.allclose(geometry.segment_distance(pts, a, b), dist)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_row_sums_and_mins_give_numpys_numbers(dtype: type) -> None:
+    """Column-at-a-time row sums and minima equal numpy's axis-1 reductions bit for bit
+    (magnitudes 1e-9 to 1, so the order of the sums shows), and so do the float32 partial
+    sums of the skin weights' export."""
+    from autoragdoll.pipeline.export import gltf
+
+    rng = np.random.default_rng(8)
+    for k in range(1, 10):
+        v = (rng.random((5000, k)) * 10.0 ** rng.integers(-9, 1, (5000, k))).astype(dtype)
+        assert np.array_equal(geometry.row_sums(v), v.sum(axis=1))
+        v[rng.random(v.shape) < 0.2] = np.inf
+        assert np.array_equal(geometry.row_mins(v), v.min(axis=1))
+    w = rng.random((5000, 4)).astype(np.float32)
+    assert np.array_equal(gltf._partial_sums(w), np.cumsum(w, axis=1, dtype=np.float32))
+
+
 def test_surface_samples_are_seeded_area_uniform_and_on_their_faces(figure: trimesh.Trimesh) -> None:
     v, f = np.asarray(figure.vertices), np.asarray(figure.faces, np.int64)
     pts, face = geometry.sample_surface(v, f, 20_000, np.random.default_rng(5))
