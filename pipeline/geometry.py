@@ -242,10 +242,22 @@ def inside_spans(t: F64, entering: BoolA) -> F64:
     return np.asarray(np.stack([t[opens], t[closes]], axis=1).reshape(-1), np.float64)
 
 
+def corners(vertices: F64, faces: I64) -> list[list[F64]]:
+    """The faces' corners one coordinate at a time: ``corner[c][k]`` (m,) is
+    ``vertices[faces][:, c, k]``, contiguous (no (m, 3, 3) triangles)."""
+    cols = [np.ascontiguousarray(vertices[:, k], dtype=np.float64) for k in range(3)]
+    return [[col[faces[:, c]] for col in cols] for c in range(3)]
+
+
 def triangle_areas(tri: F64) -> F64:
     """Areas (m,) of triangles (m, 3, 3)."""
-    a = [tri[:, 1, k] - tri[:, 0, k] for k in range(3)]  # edge vectors, one coordinate at a time
-    b = [tri[:, 2, k] - tri[:, 0, k] for k in range(3)]
+    return corner_areas([[tri[:, c, k] for k in range(3)] for c in range(3)])
+
+
+def corner_areas(corner: list[list[F64]]) -> F64:
+    """Areas (m,) of the triangles of :func:`corners` (the numbers of :func:`triangle_areas`)."""
+    a = [corner[1][k] - corner[0][k] for k in range(3)]  # edge vectors, one coordinate at a time
+    b = [corner[2][k] - corner[0][k] for k in range(3)]
     cx = a[1] * b[2] - a[2] * b[1]
     cy = a[2] * b[0] - a[0] * b[2]
     cz = a[0] * b[1] - a[1] * b[0]
@@ -259,27 +271,73 @@ def triangle_areas(tri: F64) -> F64:
     return out
 
 
+def triple_products(corner: list[list[F64]]) -> F64:
+    """(m,) c0 . (c1 x c2) of each face's corners (:func:`corners`): the cross product's
+    differences as ``cross_rows`` makes them, the three products summed as numpy's
+    ``einsum("fk,fk->f")`` sums them (the first and last, then the middle)."""
+    a, b, c = corner
+    x = b[1] * c[2] - b[2] * c[1]
+    y = b[2] * c[0] - b[0] * c[2]
+    z = b[0] * c[1] - b[1] * c[0]
+    x *= a[0]
+    z *= a[2]
+    y *= a[1]
+    x += z
+    x += y
+    return x
+
+
 def sample_triangles(tri: F64, areas: F64, count: int, rng: np.random.Generator
                      ) -> tuple[F64, I64]:
     """``count`` area-uniform random points on triangles (m, 3, 3) and each one's triangle.
 
     Deterministic for a seeded ``rng``: one draw picks the triangles, one the barycentrics.
     """
+    return _sample(lambda idx: tri[idx], len(tri), areas, count, rng)
+
+
+def sample_corners(corner: list[list[F64]], areas: F64, count: int, rng: np.random.Generator
+                   ) -> tuple[F64, I64]:
+    """:func:`sample_triangles` of the triangles of :func:`corners` (the same points),
+    gathering only the sampled faces' corners."""
+    def drawn(idx: I64) -> F64:
+        out = np.empty((len(idx), 3, 3))
+        for c in range(3):
+            for k in range(3):
+                out[:, c, k] = corner[c][k][idx]
+        return out
+
+    return _sample(drawn, len(corner[0][0]), areas, count, rng)
+
+
+def _sample(triangles: Any, m: int, areas: F64, count: int, rng: np.random.Generator
+            ) -> tuple[F64, I64]:
+    """The draws of :func:`sample_triangles` over m triangles; ``triangles(idx)`` gives the
+    (count, 3, 3) corners of the drawn ones."""
     cdf = np.cumsum(areas)
-    idx = np.minimum(np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right"), len(tri) - 1)
+    idx = np.minimum(_search_right(cdf, rng.random(count) * cdf[-1]), m - 1)
     r1, r2 = rng.random((2, count))
     flip = r1 + r2 > 1.0
     r1, r2 = np.where(flip, 1.0 - r1, r1), np.where(flip, 1.0 - r2, r2)
-    t = tri[idx]
+    t = triangles(idx)
     out: F64 = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
     return out, np.asarray(idx, np.int64)
+
+
+def _search_right(sorted_values: F64, keys: F64) -> I64:
+    """np.searchsorted(sorted_values, keys, side="right"), the keys looked up in ascending
+    order (each answer is the same; sorted keys walk the array in order)."""
+    order = np.argsort(keys, kind="stable")
+    out = np.empty(len(keys), np.int64)
+    out[order] = np.searchsorted(sorted_values, keys[order], side="right")
+    return out
 
 
 def sample_surface(vertices: F64, faces: I64, count: int, rng: np.random.Generator
                    ) -> tuple[F64, I64]:
     """(count, 3) area-uniform random points on ``faces`` of ``vertices`` and their face ids."""
-    tri = np.asarray(vertices, np.float64)[faces]
-    return sample_triangles(tri, triangle_areas(tri), count, rng)
+    corner = corners(np.asarray(vertices, np.float64), faces)
+    return sample_corners(corner, corner_areas(corner), count, rng)
 
 
 def closest_point(tm: trimesh.Trimesh, points: F64) -> tuple[F64, F64, I64]:

@@ -65,13 +65,13 @@ FEET_CELLS = 48  # ...rasterised on this many cells across its longest horizonta
 def run(mesh: Mesh, *, options: PipelineOptions) -> Projection:
     """Project every vertex onto the plane of the largest-area view of the rigged part."""
     verts, faces = rigged_faces(mesh)
-    tri = verts[faces]
-    _refuse_degenerate(mesh, verts, faces, tri)
+    corner = geometry.corners(verts, faces)
+    _refuse_degenerate(mesh, verts, faces, corner)
     up = _unit(np.asarray(mesh.up, np.float64))
-    centres, weights = _centres(tri)
+    centres, weights = _centres(corner)
     pca_dir, pca_axes = _pca(centres, weights)
     rng = np.random.default_rng(options.seed)
-    pts = _surface_samples(tri, weights, _diameter(centres), rng)
+    pts = _surface_samples(corner, weights, _diameter(centres), rng)
     frame = _mesh_frame(pca_axes, up, pts)
     grid = _Raster(pts, GRID_CELLS, frame)
     pca_area = float(grid.areas(pca_dir[None])[0])
@@ -116,9 +116,9 @@ def _footprint(mesh: Mesh, current: Projection, options: PipelineOptions) -> _Fo
     up = _unit(np.asarray(mesh.up, np.float64))
     if abs(float(current.basis[2] @ up)) > 1.0 - UPRIGHT_COS or len(faces) == 0:
         return None
-    tri = verts[faces]
-    centres, weights = _centres(tri)
-    pts = _surface_samples(tri, weights, _diameter(centres), np.random.default_rng(options.seed))
+    corner = geometry.corners(verts, faces)
+    centres, weights = _centres(corner)
+    pts = _surface_samples(corner, weights, _diameter(centres), np.random.default_rng(options.seed))
     flat = pts - np.outer(pts @ up, up)
     flat = flat - flat.mean(axis=0)
     _, vecs = np.linalg.eigh(flat.T @ flat)
@@ -207,16 +207,19 @@ def rigged_faces(mesh: Mesh) -> tuple[F64, NDArray[np.int64]]:
     return v, (rigged if len(rigged) else f)
 
 
-def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64], tri: F64) -> None:
+def _refuse_degenerate(mesh: Mesh, verts: F64, faces: NDArray[np.int64],
+                       corner: list[list[F64]]) -> None:
     """Raise DegenerateMesh for a flat rigged part, or a closed one of no volume: it has no
-    body to rig, and its masses would be arbitrary. ``tri`` is ``verts[faces]``."""
-    used = verts[used_vertices(faces, len(verts))]
+    body to rig, and its masses would be arbitrary. ``corner`` is the faces' corners
+    (:func:`geometry.corners`)."""
+    ids = used_vertices(faces, len(verts))
+    used = verts if len(ids) == len(verts) else verts[ids]
     share = geometry.thickness_share(used)
     if share < geometry.FLAT_SHARE:
         raise DegenerateMesh(
             f"the mesh is flat: {share:.2g} of its length thick (at least "
             f"{geometry.FLAT_SHARE:g} is needed for a body with volume)", stage="projection")
-    volume = abs(float(np.einsum("fk,fk->f", tri[:, 0], geometry.cross_rows(tri[:, 1], tri[:, 2])).sum())) / 6
+    volume = abs(float(geometry.triple_products(corner).sum())) / 6
     box = float(np.prod(geometry.extent(used)))
     if mesh.watertight and volume <= geometry.FLAT_SHARE * box * geometry.FLAT_SHARE:
         raise DegenerateMesh("the closed mesh encloses no volume", stage="projection")
@@ -227,12 +230,13 @@ def _unit(x: F64) -> F64:
     return x / n if n > PARALLEL_EPS else np.array([0.0, 1.0, 0.0])
 
 
-def _centres(tri: F64) -> tuple[F64, F64]:
-    """Centres (m, 3) and areas (m,) of triangles (m, 3, 3)."""
-    areas = _areas(tri)
+def _centres(corner: list[list[F64]]) -> tuple[F64, F64]:
+    """Centres (m, 3) and areas (m,) of the triangles of :func:`geometry.corners`."""
+    areas = geometry.corner_areas(corner)
     if not areas.sum() > 0:
         raise EmptyMesh("the rigged faces have zero total area", stage="projection")
-    centres: F64 = (tri[:, 0] + tri[:, 1] + tri[:, 2]) / 3.0  # tri.mean(axis=1)
+    centres: F64 = np.stack([(corner[0][k] + corner[1][k] + corner[2][k]) / 3.0
+                             for k in range(3)], axis=1)  # tri.mean(axis=1)
     return centres, areas
 
 
@@ -247,11 +251,13 @@ def _pca(centres: F64, weights: F64) -> tuple[F64, F64]:
     return axes[2], axes
 
 
-def _surface_samples(tri: F64, areas: F64, diameter: float, rng: np.random.Generator) -> F64:
-    """Area-uniform random points on the triangles, count scaled to the occupancy grid."""
+def _surface_samples(corner: list[list[F64]], areas: F64, diameter: float,
+                     rng: np.random.Generator) -> F64:
+    """Area-uniform random points on the triangles of :func:`geometry.corners`, count
+    scaled to the occupancy grid."""
     cell = diameter / GRID_CELLS
     count = int(np.clip(SAMPLES_PER_CELL * areas.sum() / cell**2, MIN_SAMPLES, MAX_SAMPLES))
-    return _sample_triangles(tri, areas, count, rng)
+    return geometry.sample_corners(corner, areas, count, rng)[0]
 
 
 def used_vertices(faces: NDArray[np.int64], n: int) -> NDArray[np.int64]:
@@ -263,15 +269,6 @@ def surface_samples(verts: F64, faces: NDArray[np.int64], count: int,
                     rng: np.random.Generator) -> F64:
     """(count, 3) area-uniform random points on the faces of the (n, 3) ``verts``."""
     return geometry.sample_surface(verts, faces, count, rng)[0]
-
-
-def _sample_triangles(tri: F64, areas: F64, count: int, rng: np.random.Generator) -> F64:
-    return geometry.sample_triangles(tri, areas, count, rng)[0]
-
-
-def _areas(tri: F64) -> F64:
-    """Areas (m,) of triangles (m, 3, 3)."""
-    return geometry.triangle_areas(tri)
 
 
 def _diameter(points: F64) -> float:

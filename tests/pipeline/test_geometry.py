@@ -59,6 +59,21 @@ def test_row_sums_and_mins_give_numpys_numbers(dtype: type) -> None:
     assert np.array_equal(gltf._partial_sums(w), np.cumsum(w, axis=1, dtype=np.float32))
 
 
+def test_corner_arrays_give_the_triangles_numbers(figure: trimesh.Trimesh) -> None:
+    """Areas, triple products and samples from per-coordinate corners equal those from the
+    (m, 3, 3) triangles bit for bit (the triple product as numpy's einsum sums it)."""
+    v, f = np.asarray(figure.vertices, np.float64), np.asarray(figure.faces, np.int64)
+    tri, corner = v[f], geometry.corners(v, f)
+    area = geometry.triangle_areas(tri)
+    assert np.array_equal(geometry.corner_areas(corner), area)
+    dots = np.einsum("fk,fk->f", tri[:, 0], geometry.cross_rows(tri[:, 1], tri[:, 2]))
+    assert np.array_equal(geometry.triple_products(corner), dots)
+    for x, y in zip(geometry.sample_corners(corner, area, 5000, np.random.default_rng(3)),
+                    geometry.sample_triangles(tri, area, 5000, np.random.default_rng(3)),
+                    strict=True):
+        assert np.array_equal(x, y)
+
+
 def test_surface_samples_are_seeded_area_uniform_and_on_their_faces(figure: trimesh.Trimesh) -> None:
     v, f = np.asarray(figure.vertices), np.asarray(figure.faces, np.int64)
     pts, face = geometry.sample_surface(v, f, 20_000, np.random.default_rng(5))

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from autoragdoll.pipeline import projection, samples
+from autoragdoll.pipeline import geometry, projection, samples
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import Mesh, Projection, frozen_array
 
@@ -102,7 +102,8 @@ def test_v_is_projected_up(name: str) -> None:
 def test_without_search_uses_pca_least_variance() -> None:
     mesh = _mesh("quadruped")
     p = projection.run(mesh, options=PipelineOptions(view_search=False))
-    centres, w = projection._centres(np.asarray(mesh.vertices)[np.asarray(mesh.faces)])
+    centres, w = projection._centres(geometry.corners(np.asarray(mesh.vertices),
+                                                      np.asarray(mesh.faces)))
     least, _ = projection._pca(centres, w)
     assert abs(p.basis[2] @ least) > 1 - 1e-9
     assert p.area == p.pca_area and p.candidates_tried == 1
@@ -204,9 +205,9 @@ def test_a_long_body_seen_a_few_degrees_off_its_side_gets_the_side_view(turn_deg
 
 def _raster(mesh: Mesh) -> tuple[projection._Raster, np.ndarray]:
     verts, faces = projection.rigged_faces(mesh)
-    tri = verts[faces]
-    centres, weights = projection._centres(tri)
-    pts = projection._surface_samples(tri, weights, projection._diameter(centres),
+    corner = geometry.corners(verts, faces)
+    centres, weights = projection._centres(corner)
+    pts = projection._surface_samples(corner, weights, projection._diameter(centres),
                                       np.random.default_rng(OPTS.seed))
     frame = projection._mesh_frame(projection._pca(centres, weights)[1], np.asarray(mesh.up), pts)
     return projection._Raster(pts, projection.GRID_CELLS, frame), pts
