@@ -453,9 +453,16 @@ class RigSurface:
         loc, ray, tri = self.mesh.ray.intersects_location(origins, directions,
                                                          multiple_hits=True)
         ray = np.asarray(ray, np.int64)
-        normals = np.asarray(self.mesh.face_normals, np.float64)[np.asarray(tri, np.int64)]
+        normals = self._face_normals()[np.asarray(tri, np.int64)]
         entering = np.einsum("ij,ij->i", normals, np.asarray(directions, np.float64)[ray]) < 0.0
         return ray, np.asarray(loc, np.float64).reshape(-1, 3), entering
+
+    def _face_normals(self) -> F64:
+        """(m, 3) unit normals of the faces (trimesh's face_normals)."""
+        ray = self.mesh.ray
+        if isinstance(ray, EmbreeRays):
+            return ray.face_normals()
+        return np.asarray(self.mesh.face_normals, np.float64)
 
     def first_hits(self, origins: F64, directions: F64) -> tuple[I64, F64]:
         """The first crossing of each ray that hits: (ray index (h,), hit point (h, 3))."""
@@ -484,7 +491,8 @@ class RigSurface:
         out = np.zeros(len(pts), bool)
         if self.empty or len(pts) == 0:
             return out
-        lo, hi = self.mesh.bounds
+        index = self.mesh.ray
+        lo, hi = index.bounds() if isinstance(index, EmbreeRays) else self.mesh.bounds
         pending = np.flatnonzero(((pts >= lo) & (pts <= hi)).all(axis=1))
         votes = np.zeros(len(pts), np.int64)
         for d in CONTAINS_DIRECTIONS:
@@ -522,6 +530,7 @@ class EmbreeRays:
         self._origin = np.zeros(3)
         self._scale = 1.0
         self._size = 1.0
+        self._bounds: tuple[F64, F64] | None = None
         self._normals: F64 | None = None
 
     def _built(self) -> Any:
@@ -532,7 +541,7 @@ class EmbreeRays:
 
             verts = np.asarray(self.mesh.vertices, np.float64)
             faces = np.asarray(self.mesh.faces, np.int64)
-            self._size = _trimesh_scale(verts, faces)
+            self._size = _trimesh_scale(self.bounds())
             self._scale = 100.0 / self._size
             self._origin = bounds(verts)[0]
             scaled = verts - self._origin
@@ -549,8 +558,19 @@ class EmbreeRays:
         scaled = (np.array(origins, dtype=np.float64) - self._origin) * self._scale
         return scene.run(scaled.astype(np.float32), directions.astype(np.float32), **kwargs)
 
-    def _face_normals(self) -> F64:
-        """trimesh's face_normals: unit cross products (v1 - v0) x (v2 - v1), 0 when degenerate."""
+    def bounds(self) -> tuple[F64, F64]:
+        """trimesh's ``bounds`` of the mesh: (lo, hi) corners of its referenced vertices' box."""
+        if self._bounds is None:
+            verts = np.asarray(self.mesh.vertices, np.float64)
+            referenced = np.zeros(len(verts), dtype=bool)
+            referenced[np.asarray(self.mesh.faces, np.int64)] = True
+            self._bounds = bounds(verts[referenced]) if referenced.any() else (
+                np.zeros(3), np.zeros(3))
+        return self._bounds
+
+    def face_normals(self) -> F64:
+        """trimesh's face_normals: unit cross products (v1 - v0) x (v2 - v1), 0 when
+        degenerate (made here, so that no trimesh cache check hashes the mesh)."""
         if self._normals is None:
             verts = np.asarray(self.mesh.vertices, np.float64)
             faces = np.asarray(self.mesh.faces, np.int64)
@@ -568,7 +588,6 @@ class EmbreeRays:
             else:
                 self._normals = np.zeros((len(faces), 3))
                 self._normals[valid] = unit
-            self.mesh.face_normals = self._normals  # trimesh's own values, for later askers
         return self._normals
 
     def intersects_location(self, ray_origins: Any, ray_directions: Any,
@@ -579,7 +598,7 @@ class EmbreeRays:
         self._built()
         base = max(RAY_OFFSET_FLOOR, self._size * RAY_OFFSET_FACTOR)
         offsets = directions * base
-        normals = self._face_normals()
+        normals = self.face_normals()
         verts = np.asarray(self.mesh.vertices, np.float64)
         first = np.asarray(self.mesh.faces, np.int64)[:, 0]
         tris, rays, points = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros((0, 3))]
@@ -619,14 +638,10 @@ class EmbreeRays:
         return np.asarray(hit) >= 0
 
 
-def _trimesh_scale(verts: F64, faces: I64) -> float:
-    """trimesh's ``scale`` of a mesh: its referenced vertices' bounding-box diagonal (1.0
-    when that is below trimesh's zero)."""
-    referenced = np.zeros(len(verts), dtype=bool)
-    referenced[faces] = True
-    if not referenced.any():
-        return 1.0
-    lo, hi = bounds(verts[referenced])
+def _trimesh_scale(box: tuple[F64, F64]) -> float:
+    """trimesh's ``scale`` of a mesh of the given bounds: their diagonal (1.0 when that is
+    below trimesh's zero)."""
+    lo, hi = box
     scale = float(((hi - lo) ** 2).sum() ** 0.5)
     return scale if scale >= trimesh.tol.zero else 1.0
 

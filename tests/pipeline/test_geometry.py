@@ -151,6 +151,9 @@ def test_embree_rays_answer_as_trimesh_intersector(figure: trimesh.Trimesh) -> N
     wrap = theirs._scene
     want = wrap.run(start, d, dists=np.asarray(reach * wrap.scale, np.float32), query="OCCLUDED")
     assert np.array_equal(ours.occluded(start, d, reach), np.asarray(want) >= 0)
+    assert np.array_equal(ours.face_normals(), theirs.mesh.face_normals)
+    assert not ours.face_normals()[5].any()
+    assert all(np.array_equal(x, y) for x, y in zip(ours.bounds(), theirs.mesh.bounds, strict=True))
 
 
 def test_grid_answers_do_not_depend_on_batch_size(figure: trimesh.Trimesh,
