@@ -46,7 +46,7 @@ from autoragdoll.pipeline.errors import (
     UnsupportedExtension,
     UnsupportedFormat,
 )
-from autoragdoll.pipeline.geometry import cross_rows, extent, is_watertight, row_norms, rows_all
+from autoragdoll.pipeline.geometry import corners, extent, is_watertight, row_norms, rows_all
 from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
 from autoragdoll.pipeline.results import Mesh, frozen_array
 
@@ -573,13 +573,15 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
     _check_finite(verts)
     verts, faces, uv = _merge_by_position(verts, faces, uv)
     cross = _face_cross(verts, faces)
-    keep = _nondegenerate(verts, faces, cross)
+    double_area = row_norms(cross)
+    keep = _nondegenerate(verts, faces, double_area)
     if not keep.any():
         raise EmptyMesh("every face is degenerate (zero area)", stage=STAGE)
-    faces, cross = faces[keep], cross[keep]
+    if not keep.all():
+        faces, cross, double_area = faces[keep], cross[keep], double_area[keep]
     verts, faces, uv = _drop_unreferenced(verts, faces, uv)
     _check_limits(len(verts), len(faces), options)
-    component, areas = _components(len(verts), faces, 0.5 * row_norms(cross))
+    component, areas = _components(len(verts), faces, 0.5 * double_area)
     rig_mask = _rig_mask(verts, component, areas, options.min_component_share)
     return Mesh(
         vertices=frozen_array(verts, np.float64),
@@ -675,18 +677,26 @@ def _trimesh_unique_rows(verts: NDArray[np.float64]) -> tuple[NDArray[np.int64],
 
 
 def _face_cross(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:
-    """(m, 3) edge cross products: face normal times twice the face area."""
-    v0 = verts[faces[:, 0]]
-    return cross_rows(verts[faces[:, 1]] - v0, verts[faces[:, 2]] - v0)
+    """(m, 3) edge cross products: face normal times twice the face area (the products
+    and differences of ``cross_rows``, from one contiguous array per corner and coordinate)."""
+    c0, c1, c2 = corners(verts, faces)
+    a = [c1[k] - c0[k] for k in range(3)]
+    b = [c2[k] - c0[k] for k in range(3)]
+    out = np.empty((len(faces), 3))
+    out[:, 0] = a[1] * b[2] - a[2] * b[1]
+    out[:, 1] = a[2] * b[0] - a[0] * b[2]
+    out[:, 2] = a[0] * b[1] - a[1] * b[0]
+    return out
 
 
 def _nondegenerate(
-    verts: NDArray[np.float64], faces: NDArray[np.int64], cross: NDArray[np.float64]
+    verts: NDArray[np.float64], faces: NDArray[np.int64], double_area: NDArray[np.float64]
 ) -> NDArray[np.bool_]:
-    """(m,) faces with three distinct corners and non-negligible area."""
+    """(m,) faces with three distinct corners and non-negligible area (``double_area``:
+    the lengths of their edge cross products)."""
     distinct = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     diag2 = float(np.sum(extent(verts) ** 2))
-    big = row_norms(cross) > 2.0 * DEGENERATE_AREA_REL * diag2
+    big = double_area > 2.0 * DEGENERATE_AREA_REL * diag2
     return np.asarray(distinct & big, np.bool_)
 
 
@@ -694,6 +704,8 @@ def _drop_unreferenced(
     verts: NDArray[np.float64], faces: NDArray[np.int64], uv: NDArray[np.float64] | None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64] | None]:
     used = np.bincount(faces.reshape(-1), minlength=len(verts)) > 0
+    if used.all():  # nothing to drop
+        return verts, np.asarray(faces, np.int64), uv
     remap = np.cumsum(used) - 1
     return verts[used], remap[faces].astype(np.int64), None if uv is None else uv[used]
 
