@@ -99,9 +99,14 @@ def contour_outline(points: F64, faces: I64, extent: float,
 def _visible_faces(points: F64, faces: I64, extent: float) -> tuple[I64, F64]:
     """Faces whose projection has non-negligible area, and their signed projected areas
     (twice the area, positive counter-clockwise)."""
-    p0 = points[faces[:, 0]]
-    area = _cross(points[faces[:, 1]] - p0, points[faces[:, 2]] - p0)
+    x, y = (np.ascontiguousarray(points[:, k]) for k in range(2))
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    x0, y0 = x[f0], y[f0]
+    area = (x[f1] - x0) * (y[f2] - y0)  # _cross(p1 - p0, p2 - p0), one coordinate at a time
+    area -= (y[f1] - y0) * (x[f2] - x0)
     keep = np.abs(area) > FACE_AREA_EPS * extent**2
+    if keep.all():
+        return faces, area
     return faces[keep], area[keep]
 
 

@@ -477,7 +477,7 @@ def _linear_prolongation(label: I64, verts: F64, area: F64, edges: I64) -> sp.cs
                        for k in range(3)], axis=1) / mass[:, None]
     li, lj = label[edges[:, 0]], label[edges[:, 1]]
     cut = li != lj
-    links = sp.csr_matrix((np.ones(2 * int(cut.sum())),
+    links = sp.csr_matrix((np.ones(2 * int(cut.sum()), bool),  # only its pattern is read
                            (np.concatenate([li[cut], lj[cut]]), np.concatenate([lj[cut], li[cut]]))),
                           shape=(c, c))
     links.sum_duplicates()

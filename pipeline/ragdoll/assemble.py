@@ -219,7 +219,7 @@ def _density(own: F64, options: PipelineOptions, mesh_vol: float, closed: bool) 
 def mesh_volume(mesh: Mesh) -> float:
     """Enclosed volume of the rigged surface (signed tetrahedra, exact when closed; a
     near-closed surface with small holes gives a close value)."""
-    faces = mesh.faces[geometry.all_marked(np.asarray(mesh.rig_mask, bool), mesh.faces)]
+    faces = geometry.rigged_faces(mesh)
     if len(faces) == 0:
         return 0.0
     vt = np.asarray(mesh.vertices, np.float64).T.copy()

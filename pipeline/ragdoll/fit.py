@@ -114,7 +114,8 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     """
     verts = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64).reshape(-1, 3)
-    faces = faces[geometry.all_marked(owner >= 0, faces)]
+    owned = owner >= 0
+    faces = faces if owned.all() else faces[geometry.all_marked(owned, faces)]
     rigged = np.flatnonzero(owner >= 0)
     if len(rigged) > MAX_FIT_VERTICES:
         rigged = np.sort(rng.choice(rigged, size=MAX_FIT_VERTICES, replace=False))
