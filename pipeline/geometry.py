@@ -453,16 +453,16 @@ class RigSurface:
         loc, ray, tri = self.mesh.ray.intersects_location(origins, directions,
                                                          multiple_hits=True)
         ray = np.asarray(ray, np.int64)
-        normals = self._face_normals()[np.asarray(tri, np.int64)]
+        normals = self._face_normals(np.asarray(tri, np.int64))
         entering = np.einsum("ij,ij->i", normals, np.asarray(directions, np.float64)[ray]) < 0.0
         return ray, np.asarray(loc, np.float64).reshape(-1, 3), entering
 
-    def _face_normals(self) -> F64:
-        """(m, 3) unit normals of the faces (trimesh's face_normals)."""
+    def _face_normals(self, which: I64) -> F64:
+        """Unit normals of faces ``which`` (trimesh's face_normals)."""
         ray = self.mesh.ray
         if isinstance(ray, EmbreeRays):
-            return ray.face_normals()
-        return np.asarray(self.mesh.face_normals, np.float64)
+            return ray.face_normals(which)
+        return np.asarray(self.mesh.face_normals, np.float64)[which]
 
     def first_hits(self, origins: F64, directions: F64) -> tuple[I64, F64]:
         """The first crossing of each ray that hits: (ray index (h,), hit point (h, 3))."""
@@ -531,7 +531,7 @@ class EmbreeRays:
         self._scale = 1.0
         self._size = 1.0
         self._bounds: tuple[F64, F64] | None = None
-        self._normals: F64 | None = None
+        self._columns: list[F64] | None = None
 
     def _built(self) -> Any:
         """The Embree scene, built on the first query."""
@@ -568,27 +568,30 @@ class EmbreeRays:
                 np.zeros(3), np.zeros(3))
         return self._bounds
 
-    def face_normals(self) -> F64:
-        """trimesh's face_normals: unit cross products (v1 - v0) x (v2 - v1), 0 when
-        degenerate (made here, so that no trimesh cache check hashes the mesh)."""
-        if self._normals is None:
-            verts = np.asarray(self.mesh.vertices, np.float64)
-            faces = np.asarray(self.mesh.faces, np.int64)
-            corner = [[np.ascontiguousarray(verts[:, k])[faces[:, c]] for k in range(3)]
-                      for c in range(3)]
-            a = [corner[1][k] - corner[0][k] for k in range(3)]
-            b = [corner[2][k] - corner[1][k] for k in range(3)]
-            cross = np.empty((len(faces), 3))
-            cross[:, 0] = a[1] * b[2] - a[2] * b[1]
-            cross[:, 1] = a[2] * b[0] - a[0] * b[2]
-            cross[:, 2] = a[0] * b[1] - a[1] * b[0]
-            unit, valid = trimesh.util.unitize(cross, check_valid=True)
-            if valid.all():
-                self._normals = np.asarray(unit, np.float64)
-            else:
-                self._normals = np.zeros((len(faces), 3))
-                self._normals[valid] = unit
-        return self._normals
+    def face_normals(self, which: I64 | None = None) -> F64:
+        """trimesh's face_normals (all faces, or rows ``which``): unit cross products
+        (v1 - v0) x (v2 - v1), 0 when degenerate; made here for just the faces asked about
+        (each row is unitised on its own: the same numbers for any set of rows), so that no
+        trimesh cache check hashes the mesh."""
+        verts = np.asarray(self.mesh.vertices, np.float64)
+        faces = np.asarray(self.mesh.faces, np.int64)
+        if which is not None:
+            faces = faces[which]
+        if self._columns is None:
+            self._columns = [np.ascontiguousarray(verts[:, k]) for k in range(3)]
+        corner = [[col[faces[:, c]] for col in self._columns] for c in range(3)]
+        a = [corner[1][k] - corner[0][k] for k in range(3)]
+        b = [corner[2][k] - corner[1][k] for k in range(3)]
+        cross = np.empty((len(faces), 3))
+        cross[:, 0] = a[1] * b[2] - a[2] * b[1]
+        cross[:, 1] = a[2] * b[0] - a[0] * b[2]
+        cross[:, 2] = a[0] * b[1] - a[1] * b[0]
+        unit, valid = trimesh.util.unitize(cross, check_valid=True)
+        if valid.all():
+            return np.asarray(unit, np.float64)
+        out = np.zeros((len(faces), 3))
+        out[valid] = unit
+        return out
 
     def intersects_location(self, ray_origins: Any, ray_directions: Any,
                             multiple_hits: bool = True, **_: Any) -> tuple[F64, I64, I64]:
@@ -598,7 +601,6 @@ class EmbreeRays:
         self._built()
         base = max(RAY_OFFSET_FLOOR, self._size * RAY_OFFSET_FACTOR)
         offsets = directions * base
-        normals = self.face_normals()
         verts = np.asarray(self.mesh.vertices, np.float64)
         first = np.asarray(self.mesh.faces, np.int64)[:, 0]
         tris, rays, points = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros((0, 3))]
@@ -614,7 +616,7 @@ class EmbreeRays:
             last[hit_rays] = hit_tris
             ok_rays, ok_tris, dupe_rays = hit_rays[~dupe], hit_tris[~dupe], hit_rays[dupe]
             landed, valid = trimesh.intersections.planes_lines(
-                plane_origins=verts[first[ok_tris]], plane_normals=normals[ok_tris],
+                plane_origins=verts[first[ok_tris]], plane_normals=self.face_normals(ok_tris),
                 line_origins=origins[ok_rays], line_directions=directions[ok_rays])
             ok_rays, ok_tris = ok_rays[valid], ok_tris[valid]
             points.append(landed)

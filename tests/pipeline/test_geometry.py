@@ -152,6 +152,8 @@ def test_embree_rays_answer_as_trimesh_intersector(figure: trimesh.Trimesh) -> N
     want = wrap.run(start, d, dists=np.asarray(reach * wrap.scale, np.float32), query="OCCLUDED")
     assert np.array_equal(ours.occluded(start, d, reach), np.asarray(want) >= 0)
     assert np.array_equal(ours.face_normals(), theirs.mesh.face_normals)
+    some = np.random.default_rng(1).integers(0, len(f), 777)
+    assert np.array_equal(ours.face_normals(some), theirs.mesh.face_normals[some])
     assert not ours.face_normals()[5].any()
     assert all(np.array_equal(x, y) for x, y in zip(ours.bounds(), theirs.mesh.bounds, strict=True))
 
