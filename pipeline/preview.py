@@ -15,6 +15,13 @@ sample the drop takes 0.29 s of CPU with them and 0.11 s without (1.4-6.2x, medi
 on the dev models), and its end pose moves by 0.1% of the model's height. Where a landing
 is chaotic the end pose moves more (a median 2.9% of the height over the dev models), as
 with any change to the step.
+
+The simulation ends once the drop is at rest, and the frames left hold its pose: at rest,
+no body moved over the last REST_WINDOW_SECONDS so much that, at that rate, the frames left
+would carry it REST_DRIFT_SHARE of the model's height. Without noslip resting contacts
+creep, so a drop seldom rests long before its end: on the 27 dev models 24 came to rest, at
+a median 2.5 s, for 17% less CPU (the 1k bench humanoid 28%), and the held joints were at
+most 0.36% of the height (median 0.15%) from where the full 3 s took them.
 """
 
 from __future__ import annotations
@@ -31,6 +38,11 @@ PREVIEW_FPS = 30
 DROP_HEIGHT_SHARE = 0.5  # the root starts this share of the model's height above bind pose
 PREVIEW_NOSLIP_ITERATIONS = 0  # ragdoll.xml's own noslip passes are off in the preview
 PROGRESS_EVERY_FRAMES = 10
+# At rest: over the last REST_WINDOW_SECONDS no body moved so much that the frames left, at
+# that rate, would move it by REST_DRIFT_SHARE of the model's height; those frames then hold
+# the pose (the drop's simulation ends there).
+REST_WINDOW_SECONDS = 1.0 / 3.0
+REST_DRIFT_SHARE = 0.0025
 
 
 def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
@@ -48,12 +60,13 @@ def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
 
 def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_SECONDS,
         fps: int = PREVIEW_FPS, progress: Progress | None = None,
-        model_xml: bytes | None = None) -> PhysicsPreview:
+        model_xml: bytes | None = None, rest_share: float = REST_DRIFT_SHARE) -> PhysicsPreview:
     """Simulate the drop and sample every joint's world rotation and position.
 
-    ``progress(f)`` is called with the simulated share of the drop every
+    ``progress(f)`` is called with the share of the frames done every
     PROGRESS_EVERY_FRAMES frames (it may raise to stop the run). ``model_xml`` is
-    ``mjcf.to_mjcf(doll, skel)`` when already made.
+    ``mjcf.to_mjcf(doll, skel)`` when already made. Once the drop is at rest (see
+    REST_DRIFT_SHARE; ``rest_share=0`` never) the remaining frames hold its pose.
     """
     report = progress or (lambda f: None)
     xml = mjcf.to_mjcf(doll, skel) if model_xml is None else model_xml
@@ -63,7 +76,8 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     up = np.asarray(doll.up, np.float64)
     up = up / np.linalg.norm(up)
     heights = np.asarray(mesh.vertices, np.float64) @ up
-    data.qpos[:3] += up * DROP_HEIGHT_SHARE * float(np.ptp(heights) if len(heights) else 0.0)
+    height = float(np.ptp(heights)) if len(heights) else 0.0
+    data.qpos[:3] += up * DROP_HEIGHT_SHARE * height
     mujoco.mj_forward(model, data)
     ids = [model.body(b.name).id for b in doll.bodies]
     bind_origin = np.array([mjcf.body_origin(doll, i) for i in range(len(doll.bodies))])
@@ -71,23 +85,19 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     times = np.arange(frames, dtype=np.float64) / fps
     rots = np.zeros((frames, len(ids), 3, 3))
     origins = np.zeros((frames, len(ids), 3))
-    steps = 0
-    dt = float(model.opt.timestep)
+    points = np.zeros((frames, 2 * len(ids), 3))  # every body's frame origin and centre of mass
+    window = max(1, int(round(REST_WINDOW_SECONDS * fps)))
+    steps, rest = 0, -1
     for f, t in enumerate(times):
-        # The steps up to frame f in one call: its clock advances as MuJoCo's does (time +=
-        # timestep a step), so the frames see the same states as stepping one at a time.
-        clock, n = float(data.time), 0
-        while clock < t - 0.5 * dt:
-            clock += dt
-            n += 1
-        if n:
-            mujoco.mj_step(model, data, n)
-            steps += n
-        while data.time < t - 0.5 * dt:  # never taken while the clocks agree
-            mujoco.mj_step(model, data)
-            steps += 1
-        rots[f] = data.xmat[ids].reshape(-1, 3, 3)
-        origins[f] = data.xpos[ids]
+        if rest < 0:
+            steps += _step_to(model, data, float(t))
+            rots[f] = data.xmat[ids].reshape(-1, 3, 3)
+            origins[f] = data.xpos[ids]
+            points[f] = np.concatenate([data.xpos[ids], data.xipos[ids]])
+            if _at_rest(points[: f + 1], frames - 1 - f, window, rest_share * height):
+                rest = f
+        else:
+            rots[f], origins[f] = rots[rest], origins[rest]
         if f % PROGRESS_EVERY_FRAMES == 0:
             report(f / frames)
     finite = bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
@@ -96,9 +106,36 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
         times=times, rotations=quats, positions=positions,
         diagnostics={"seconds": float(times[-1]), "fps": fps, "steps": steps,
                      "timestep": float(model.opt.timestep), "finite": finite,
+                     "rest_time": float(times[rest]) if rest >= 0 else None,
                      "end_speed": float(np.abs(data.qvel).max()) if data.qvel.size else 0.0,
                      "warnings": int(sum(int(w.number) for w in data.warning))},
     )
+
+
+def _step_to(model: mujoco.MjModel, data: mujoco.MjData, t: float) -> int:
+    """Step the simulation to time ``t`` (to half a step); the number of steps taken."""
+    # The steps in one call: its clock advances as MuJoCo's does (time += timestep a step),
+    # so the frames see the same states as stepping one at a time.
+    dt = float(model.opt.timestep)
+    clock, n = float(data.time), 0
+    while clock < t - 0.5 * dt:
+        clock += dt
+        n += 1
+    if n:
+        mujoco.mj_step(model, data, n)
+    while data.time < t - 0.5 * dt:  # never taken while the clocks agree
+        mujoco.mj_step(model, data)
+        n += 1
+    return n
+
+
+def _at_rest(points: F64, frames_left: int, window: int, tolerance: float) -> bool:
+    """Whether the last frame's points moved so little over the ``window`` frames before it
+    that ``frames_left`` more frames at that rate would move none by ``tolerance``."""
+    if frames_left <= 0 or len(points) <= window:
+        return False
+    moved = float(np.linalg.norm(points[-window - 1:] - points[-1], axis=-1).max())
+    return moved * frames_left / window < tolerance
 
 
 def _joint_poses(doll: Ragdoll, skel: Skeleton, rots: F64, origins: F64, bind_origin: F64

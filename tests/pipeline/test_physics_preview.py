@@ -110,6 +110,35 @@ def test_joints_move_with_their_bodies_and_the_figure_falls_and_lands(name: str)
     assert end_low > floor - 0.05 * height
 
 
+@pytest.mark.parametrize("name", SAMPLES)
+def test_a_drop_at_rest_holds_its_pose_within_the_drift_bound(name: str) -> None:
+    """Up to rest the frames are the full simulation's; the held ones stay within
+    REST_DRIFT_SHARE of the height of where the full simulation goes on to."""
+    result = _run(name)
+    motion = _motion(name)
+    full = preview.run(result.mesh, result.skeleton, result.ragdoll, rest_share=0.0,
+                       model_xml=result.artifacts["ragdoll.xml"])
+    assert full.diagnostics["rest_time"] is None
+    rest = motion.diagnostics["rest_time"]
+    if rest is None:
+        assert np.array_equal(motion.positions, full.positions)
+        return
+    k = int(round(rest * preview.PREVIEW_FPS))
+    assert np.array_equal(motion.positions[: k + 1], full.positions[: k + 1])
+    assert np.array_equal(motion.positions[k:], np.broadcast_to(motion.positions[k],
+                                                                motion.positions[k:].shape))
+    assert motion.diagnostics["steps"] < full.diagnostics["steps"]
+    height = float(np.ptp(np.asarray(result.mesh.vertices) @ np.asarray(result.ragdoll.up)))
+    drift = np.linalg.norm(motion.positions - full.positions, axis=-1).max()
+    assert drift < preview.REST_DRIFT_SHARE * height
+
+
+def test_a_drop_that_settles_ends_its_simulation_early() -> None:
+    """The octopus lands flat and rests within a second: the rest of the preview is held."""
+    rest = _motion("octopus").diagnostics["rest_time"]
+    assert rest is not None and rest < preview.PREVIEW_SECONDS - 0.5
+
+
 def test_option_turns_the_preview_off() -> None:
     mesh = samples.to_mesh(samples.make("humanoid", segments=8))
     result = run_pipeline(mesh, PipelineOptions(physics_preview=False))
