@@ -317,10 +317,12 @@ class _Raster:
 
     def _index(self, coord: F64) -> NDArray[np.signedinteger[Any]]:
         """Cell index in [0, cells] (coordinates lie within +-radius), as int32 while that
-        holds the flat index of a whole chunk, DIRECTION_CHUNK x (cells + 1)^2."""
+        holds the flat index of a whole chunk, DIRECTION_CHUNK x (cells + 1)^2. ``coord``
+        (a fresh product) is shifted and scaled in place."""
         wide = DIRECTION_CHUNK * (self.cells + 1) ** 2 >= 2**31
-        out: NDArray[np.signedinteger[Any]] = ((coord + self.radius) * (1.0 / self.cell)).astype(
-            np.int64 if wide else np.int32)
+        coord += self.radius
+        coord *= 1.0 / self.cell
+        out: NDArray[np.signedinteger[Any]] = coord.astype(np.int64 if wide else np.int32)
         return out
 
 
