@@ -3,7 +3,8 @@
 Run: ``python -m bench.bench_truth`` (``--models`` for the glTF reference rigs only; ``--bones``
 adds a per-humanBone table of the named-joint error and its offset; ``--rigs A.glb B.glb ...``
 scores those rigged GLBs instead of the dev set, with humanBones read off their Mixamo or
-Unreal bone names). For each
+Unreal bone names; ``--no-controls`` leaves out reference joints that move no vertex and hang
+from none that does, such as IK pole targets). For each
 model it prints, as shares of the model's height: the mean distance from each reference joint
 to our nearest bone (recall) and from each of our joints to the nearest reference bone
 (precision), plus joint counts. Then, in RigNet units (shares of the longest bounding-box
@@ -141,6 +142,53 @@ def skin_reference_named(path: Path) -> tuple[np.ndarray, np.ndarray, list[str |
     return np.array(joints), np.array(bones, np.int64).reshape(-1, 2), names
 
 
+_COMPONENT = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_NORMALIZED = {5121: 255.0, 5123: 65535.0}
+
+
+def _accessor(g: pygltflib.GLTF2, blob: bytes, i: int, width: int) -> np.ndarray:
+    """(count, width) float array of accessor ``i`` (tightly packed or strided views)."""
+    acc = g.accessors[i]
+    view = g.bufferViews[acc.bufferView]
+    dtype = np.dtype(_COMPONENT[acc.componentType])
+    stride = view.byteStride or dtype.itemsize * width
+    start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+    raw = np.frombuffer(blob, np.uint8, stride * (acc.count - 1) + dtype.itemsize * width, start)
+    rows = np.lib.stride_tricks.as_strided(raw, (acc.count, dtype.itemsize * width), (stride, 1))
+    out = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, width).astype(np.float64)
+    return out / _NORMALIZED[acc.componentType] if acc.normalized else out
+
+
+def rig_controls(path: Path) -> set[str]:
+    """Names of skin joints that move no vertex and hang from none that does: IK pole
+    targets and control roots placed away from the body, which are no joint of it."""
+    g = pygltflib.GLTF2().load(str(path))
+    blob = g.binary_blob()
+    moving: set[int] = set()
+    for node in g.nodes:
+        if node.skin is None or node.mesh is None:
+            continue
+        joints = g.skins[node.skin].joints
+        for prim in g.meshes[node.mesh].primitives:
+            a = prim.attributes
+            if a.JOINTS_0 is None or a.WEIGHTS_0 is None:
+                continue
+            idx, w = _accessor(g, blob, a.JOINTS_0, 4), _accessor(g, blob, a.WEIGHTS_0, 4)
+            moving |= {joints[int(k)] for k in np.unique(idx[w > 0]) if int(k) < len(joints)}
+    parent = {c: i for i, n in enumerate(g.nodes) for c in (n.children or [])}
+
+    def drives(j: int) -> bool:
+        while True:
+            if j in moving:
+                return True
+            if j not in parent:
+                return False
+            j = parent[j]
+
+    skinned = {j for skin in g.skins for j in skin.joints}
+    return {str(g.nodes[j].name) for j in skinned if not drives(j)}
+
+
 def tgf_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
     text = path.read_text().split("#")
     joints = np.array([[float(v) for v in ln.split()[1:4]] for ln in text[0].splitlines()
@@ -251,15 +299,29 @@ def _frame(skel: Skeleton) -> np.ndarray:
     return np.stack([up, fwd, np.cross(up, fwd)])
 
 
-def truth_table(paths: list[Path] | None = None) -> list[dict[str, Any]]:
+def _without(joints: np.ndarray, bones: np.ndarray, names: list[str | None],
+             drop: set[str]) -> tuple[np.ndarray, np.ndarray, list[str | None]]:
+    """The reference rig without the named joints (and the bones that touch them)."""
+    keep = np.array([n not in drop for n in names], bool)
+    index = np.cumsum(keep) - 1
+    ok = keep[bones[:, 0]] & keep[bones[:, 1]] if len(bones) else np.zeros(0, bool)
+    return (joints[keep], index[bones[ok]].reshape(-1, 2),
+            [n for n, k in zip(names, keep, strict=True) if k])
+
+
+def truth_table(paths: list[Path] | None = None, drop_controls: bool = False
+                ) -> list[dict[str, Any]]:
     """One row of scores per reference-rigged model: the dev set's, or ``paths`` (rigged GLBs;
-    their humanBones are read off Mixamo or Unreal bone names)."""
+    their humanBones are read off Mixamo or Unreal bone names). ``drop_controls`` leaves out
+    the reference rig's controls (:func:`rig_controls`)."""
     rows = []
     for path in paths if paths is not None else [MODELS / n for n in TRUTH_MODELS]:
         name = path.name
         if not path.exists():
             continue
         joints, bones, names = skin_reference_named(path)
+        if drop_controls:
+            joints, bones, names = _without(joints, bones, names, rig_controls(path))
         truth = REFERENCE_HUMANOID.get(name) or named_reference(names)
         res = run_pipeline(MeshSource(path.read_bytes(), path.suffix[1:]), PipelineOptions())
         v = res.mesh.vertices
@@ -317,7 +379,7 @@ def print_bone_table(rows: list[dict[str, Any]]) -> None:
 def main() -> None:
     args = sys.argv[1:]
     rigs = [Path(a) for a in args[args.index("--rigs") + 1:]] if "--rigs" in args else None
-    rows = truth_table(rigs)
+    rows = truth_table(rigs, drop_controls="--no-controls" in args)
     print_truth_table(rows)
     if "--bones" in sys.argv[1:]:
         print_bone_table(rows)

@@ -44,6 +44,12 @@ JOIN_WIDTHS = 1.0
 INNER_REACH = 1.0
 ACROSS_SHARES = (0.5, 0.6, 0.7, 0.8, 0.9)
 SMOOTH_ITERATIONS = 4
+# A leaf end of a shape seen upright (|up . v| >= STANDING_VIEW) within GROUND_SHARE of the
+# outline's height from its bottom, reached within STANDING_ANGLE degrees of straight down,
+# stands on the ground: a leg, kept however short.
+STANDING_VIEW = 0.9
+GROUND_SHARE = 0.05
+STANDING_ANGLE = 35.0
 # A loop's side under this share of its other side's median width is a strap along a limb.
 STRAP_RATIO = 0.35
 
@@ -65,9 +71,10 @@ def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
     _prune_short(graph, options.prune_min_edges)
     torso = biped.rebuild(graph, sil, up_alignment=up_alignment, spacing=tri.spacing)
     roles, spine_nodes = (torso.roles, torso.spine_nodes) if torso else ({}, set())
+    ground = _ground_line(sil) if up_alignment >= STANDING_VIEW else None
     narrow = (_prune_inner_growths(graph, sil.geometry, _torso_nodes(roles), spine_nodes)
               if torso else _prune_narrow_joins(graph, boundary,
-                                                frozenset(n for cut in cuts for n in cut)))
+                                                frozenset(n for cut in cuts for n in cut), ground))
     bridges = _connect_components(graph)
     if graph.g.number_of_edges() == 0:
         raise DegenerateSkeleton("the chordal axis is empty after pruning", stage=STAGE)
@@ -166,12 +173,29 @@ def _prune_short(graph: AxisGraph, min_edges: int) -> None:
                 break
 
 
+def _ground_line(sil: Silhouette) -> float:
+    """Image height under which a leaf end stands on the ground (the outline seen upright)."""
+    _, low, _, high = (float(x) for x in sil.geometry.bounds)
+    return low + GROUND_SHARE * (high - low)
+
+
+def _standing(p: F64, ground: float | None) -> bool:
+    """True for a leaf chain (leaf first) that reaches the ground from above, within
+    STANDING_ANGLE of straight down: a leg, however short beside the body (a pig's)."""
+    if ground is None or float(p[0, 1]) > ground:
+        return False
+    d = p[0] - p[-1]
+    return bool(-d[1] >= np.cos(np.deg2rad(STANDING_ANGLE)) * float(np.linalg.norm(d)))
+
+
 def _prune_narrow_joins(graph: AxisGraph, boundary: object,
-                        loop_ends: frozenset[int] = frozenset()) -> int:
+                        loop_ends: frozenset[int] = frozenset(),
+                        ground: float | None = None) -> int:
     """Drop leaf chains shorter than JOIN_WIDTHS x the body's width at their junction,
     shortest first, while more than two leaves remain; return how many were dropped. A
-    chain ending at a cut cycle's end (``loop_ends``: half a handle) is kept; the width at
-    a trunk's end forked in two is measured just beside the fork (:func:`_join_width`)."""
+    chain ending at a cut cycle's end (``loop_ends``: half a handle) is kept, and so is one
+    standing on the ground (:func:`_standing`; ``ground`` is None unless seen upright); the
+    width at a trunk's end forked in two is measured just beside the fork (:func:`_join_width`)."""
     g, pos = graph.g, graph.pos
     dropped = 0
     while sum(1 for n in g.nodes if g.degree(n) == 1) > 2:
@@ -194,6 +218,8 @@ def _prune_narrow_joins(graph: AxisGraph, boundary: object,
                 width = _join_width(graph, junction, set(ch) - {junction}, boundary)
             else:
                 width = 2.0 * float(node_radius(graph, [junction], boundary)[0])
+            if _standing(p, ground):
+                continue
             if length < JOIN_WIDTHS * width and (best is None or length / width < best[0]):
                 best = (length / width, ch[:-1])
         if best is None:

@@ -4,7 +4,8 @@ The evidence is measured on the lifted (3D) curve skeleton and the mesh, about t
 so it does not depend on the view, on rotation about up, or on scale: the limbs (leaf
 branches) and their lengths, how upright the body stands (height over its longest
 horizontal extent), and how many separate leaf ends touch the ground (a leg the lifting split
-off one seen behind another counts as its own contact). A biped is a figure
+off one seen behind another counts as its own contact, and so do two legs whose feet touch,
+their loop cut where they meet). A biped is a figure
 whose torso the axis rebuilt and on which the biped template found two arms and two legs; a
 quadruped stands on four separate ground contacts (five with a tail or trunk reaching down)
 and is longer than it is tall.
@@ -36,8 +37,10 @@ class Classification:
     evidence: dict[str, Any] = field(default_factory=dict)
 
 
-def classify(mesh: Mesh, curve: CurveSkeleton, *, biped_found: bool) -> Classification:
-    """Classify the shape; ``biped_found`` says whether the biped template fitted."""
+def classify(mesh: Mesh, curve: CurveSkeleton, *, biped_found: bool,
+             loops: tuple[tuple[int, int], ...] = ()) -> Classification:
+    """Classify the shape; ``biped_found`` says whether the biped template fitted; ``loops``
+    are the axis's cut cycles (its two new ends), as in :class:`ChordalAxis`."""
     up = np.asarray(mesh.up, np.float64)
     verts = np.asarray(mesh.vertices, np.float64)
     if np.asarray(mesh.rig_mask, bool).any():
@@ -56,6 +59,8 @@ def classify(mesh: Mesh, curve: CurveSkeleton, *, biped_found: bool) -> Classifi
     leaves = np.flatnonzero(degree == 1)
     copies = {int(new) for new, _ in curve.node_copies}
     low = [n for n in leaves if curve.nodes[n] @ up <= ground + GROUND_ZONE * height]
+    # two legs whose feet touch make a loop, cut where they meet: one end of each leg
+    copies |= {int(b) for a, b in loops if int(a) in low and int(b) in low}
     contacts = _distinct(np.array([curve.nodes[n] for n in low if n not in copies],
                                   np.float64).reshape(-1, 3), CONTACT_APART * max(extent, height))
     contacts += sum(n in copies for n in low)  # a split branch's copy: a limb hidden behind

@@ -51,9 +51,10 @@ LEGS = ("front_left", "front_right", "hind_left", "hind_right")
 ENDS = frozenset({"head_end", "tail_end", *(f"{leg}_end" for leg in LEGS)})
 
 
-def build(mesh: Mesh, curve: CurveSkeleton) -> Template | None:
+def build(mesh: Mesh, curve: CurveSkeleton,
+          loops: tuple[tuple[int, int], ...] = ()) -> Template | None:
     """The quadruped template, or None when four feet, two leg pairs and a head are not all
-    found."""
+    found; ``loops`` are the axis's cut cycles (two legs whose feet touch are cut there)."""
     g = curve_graph(curve)
     up = np.asarray(mesh.up, np.float64)
     verts = np.asarray(mesh.vertices, np.float64)
@@ -61,7 +62,7 @@ def build(mesh: Mesh, curve: CurveSkeleton) -> Template | None:
     ground, height = float(h.min()), max(float(np.ptp(h)), 1e-12)
     extent = float(np.ptp(verts, axis=0).max())
     leaves = [int(n) for n in g.nodes if g.degree(n) == 1]
-    feet = _feet(curve, leaves, up, ground, height, CONTACT_APART * max(extent, height))
+    feet = _feet(curve, leaves, up, ground, height, CONTACT_APART * max(extent, height), loops)
     if len(feet) != 4 or not all(nx.has_path(g, feet[0], f) for f in feet[1:]):
         return None
     steiner = set().union(*(nx.shortest_path(g, a, b, weight="length")
@@ -101,11 +102,13 @@ def _snout(curve: CurveSkeleton, cands: list[int], body: F64, up: F64) -> int:
 
 
 def _feet(curve: CurveSkeleton, leaves: list[int], up: F64, ground: float, height: float,
-          tol: float) -> list[int]:
-    """The lowest leaf of each separate ground contact, and the copies of split legs."""
-    copies = {int(new) for new, _ in curve.node_copies}
+          tol: float, loops: tuple[tuple[int, int], ...] = ()) -> list[int]:
+    """The lowest leaf of each separate ground contact, the copies of split legs, and the
+    second end of a loop cut where two feet touch."""
     low = sorted((n for n in leaves if curve.nodes[n] @ up <= ground + GROUND_ZONE * height),
                  key=lambda n: (float(curve.nodes[n] @ up), n))
+    copies = {int(new) for new, _ in curve.node_copies}
+    copies |= {int(b) for a, b in loops if int(a) in low and int(b) in low}
     feet: list[int] = []
     for n in low:
         if n in copies or all(np.linalg.norm(curve.nodes[n] - curve.nodes[m]) >= tol

@@ -89,9 +89,10 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     if len(joints.positions) < 2:
         raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
     template = biped_template.build(mesh, axis, curve)
-    kind = classification.classify(mesh, curve, biped_found=template is not None)
+    kind = classification.classify(mesh, curve, biped_found=template is not None,
+                                   loops=axis.loops)
     if kind.kind == "quadruped":
-        template = quadruped_template.build(mesh, curve)
+        template = quadruped_template.build(mesh, curve, loops=axis.loops)
     up = np.asarray(mesh.up, np.float64)
     template_roles: dict[int, str] = {}
     if template is not None:

@@ -130,3 +130,26 @@ def test_an_arm_ends_at_its_hand_not_at_a_flap_lying_back_along_it() -> None:
     for name in ("hand_l", "hand_r"):
         p = flapped.skeleton.positions[flapped.skeleton.names.index(name)]
         assert min(float(np.linalg.norm(p - h)) for h in hands) < 0.1, name
+
+
+def test_two_feet_that_touch_are_two_ground_contacts() -> None:
+    """A quadruped whose hind feet touch: the axis's loop through both hind legs is cut where
+    they meet, leaving two leaf ends at one place. Counted as one contact the figure stands
+    on three feet; with the loop's two ends it is a quadruped."""
+    from autoragdoll.pipeline import classification, mesh_io
+    from autoragdoll.pipeline.results import CurveSkeleton, frozen_array
+
+    box = trimesh.creation.box(extents=(2.7, 1.5, 0.6)).apply_translation((0.85, 0.75, 0.0))
+    mesh = mesh_io.load_mesh(box.export(file_type="obj").encode(), file_type="obj",
+                             options=PipelineOptions())
+    nodes = np.array([[0.0, 1.0, 0.0], [2.0, 1.0, 0.0], [-0.2, 0.0, 0.1], [0.3, 0.0, -0.1],
+                      [2.0, 0.0, 0.0], [2.0, 0.0, 0.0], [-0.5, 1.5, 0.0]])
+    ends = [(0, 1), (0, 2), (0, 3), (1, 4), (1, 5), (0, 6)]
+    curve = CurveSkeleton(
+        nodes=frozen_array(nodes), branches=tuple(frozen_array(nodes[[a, b]]) for a, b in ends),
+        branch_nodes=frozen_array(np.array(ends, np.int64)),
+        branch_radius=tuple(frozen_array(np.full(2, 0.1)) for _ in ends), method="raycast")
+    alone = classification.classify(mesh, curve, biped_found=False)
+    cut = classification.classify(mesh, curve, biped_found=False, loops=((4, 5),))
+    assert (alone.evidence["ground_contacts"], alone.kind) == (3, "other")
+    assert (cut.evidence["ground_contacts"], cut.kind) == (4, "quadruped")
