@@ -340,17 +340,25 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     hits, entering = hits[order], entering[order]
     below = hits[hits <= pelvis_h]
     crotch = float(below.max()) if len(below) else None
+    bottom = _span_bottom(hits, entering, probe)
+    if bottom is not None and (crotch is None or bottom > crotch):
+        return bottom
+    return crotch
+
+
+def _span_bottom(hits: F64, entering: BoolA, probe: float) -> float | None:
+    """Bottom of the span inside the body that holds height ``probe``, from a vertical
+    line's sorted crossings; None when there is none or the crossings do not nest (open or
+    flipped shells)."""
     tol = 1e-9 * max(1.0, float(np.abs(hits).max(initial=0.0)))
     again = np.concatenate([[False], (np.diff(hits) <= tol) & (entering[1:] == entering[:-1])])
     hits, entering = hits[~again], entering[~again]  # a line through a shared edge
     depth = np.cumsum(np.where(entering, 1, -1))
     if len(hits) == 0 or depth.min() < 0 or depth[-1] != 0:
-        return crotch  # crossings that do not nest (open or flipped shells)
+        return None
     spans = inside_spans(hits, entering).reshape(-1, 2)
     holding = spans[(spans[:, 0] <= probe) & (spans[:, 1] >= probe)]
-    if len(holding) and (crotch is None or float(holding[0, 0]) > crotch):
-        return float(holding[0, 0])
-    return crotch
+    return float(holding[0, 0]) if len(holding) else None
 
 
 def _leg_piece_tops(mesh: Mesh, legs: list[LimbPath], below: float, up: F64
