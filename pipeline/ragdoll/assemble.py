@@ -83,7 +83,7 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> Ragdoll:
         bodies=tuple(bodies), constraints=constraints, disabled_collisions=disabled, root=root,
         up=up, gravity=physics.GRAVITY, vertical_span=span, friction=friction, loops=loops,
     )
-    return replace(doll, diagnostics=_diagnostics(mesh, doll, axes, rounds, options.seed))
+    return replace(doll, diagnostics=_diagnostics(mesh, doll, axes, rounds))
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,14 +141,14 @@ def _fit_and_separate(
         body_parent = fitting.body_tree(skel, joints)
         fits = [fit(j, g) for j, g in zip(joints, groups, strict=True)]
         fitting.cover(fits, [fitting.vertex_points(pts, g, n_vert) for g in groups])
-        gone = merge.swallowed(fits, groups, body_parent, rng)
+        gone = merge.swallowed(fits, groups, body_parent)
         if not gone:
             break
         joints, groups = merge.merge(joints, groups, body_parent, gone)
     edges = {(int(p), i) for i, p in enumerate(body_parent) if p >= 0}
     edges |= {(c.body1, c.body2) for c in _loop_constraints(skel, joints, body_parent)}
     cover = separate.cover_sample(mesh, rng)
-    fits, rounds, welds = separate.separate_or_weld(fits, edges, cover, options.seed)
+    fits, rounds, welds = separate.separate_or_weld(fits, edges, cover)
     return fits, joints, body_parent, edges, welds, rounds
 
 
@@ -179,18 +179,18 @@ def _loop_constraints(skel: Skeleton, joints: list[int],
     return tuple(out)
 
 
-def _own_volumes(fits: list[Fit], seed: int) -> F64:
-    """Each body's volume with space shared by k bodies counted 1/k to each (Monte Carlo).
+def _own_volumes(fits: list[Fit]) -> F64:
+    """Each body's volume with space shared by k bodies counted 1/k to each (quasi-Monte
+    Carlo: the fixed volume samples of :meth:`Shape.lattice_draws`).
 
     Their sum is the volume of the bodies' union, so overlaps near joints add no mass.
     """
-    rng = np.random.default_rng(seed)
     out = np.zeros(len(fits))
     near: list[list[int]] = [[] for _ in fits]  # bodies whose bounding spheres meet
     for a, b in fitting.near_pairs(fits):
         near[a].append(b)
         near[b].append(a)
-    samples = fitting.samples_inside(fits, OVERLAP_SAMPLES, rng)
+    samples = fitting.samples_inside(fits, OVERLAP_SAMPLES)
     tests = [(i, j) for i in range(len(fits)) for j in sorted(near[i])]
     held = fitting.inside_many([(fits[j], samples[i]) for i, j in tests])
     k = [np.ones(len(pts)) for pts in samples]
@@ -253,7 +253,7 @@ def _make_bodies(fits: list[Fit], joints: list[int], skel: Skeleton, options: Pi
                  ) -> tuple[list[Body], list[F64], tuple[float, float], ContactFriction]:
     """The bodies, their axes (each Body.axes), the model's span along up and its
     model-wide contact friction."""
-    own = _own_volumes(fits, options.seed)
+    own = _own_volumes(fits)
     rho = _density(own, options, body_volume_hint, closed)
     finished = [f.shape.finish(f.size) for f in fits]
     quats = _quats([f.axes for f in fits])
@@ -316,13 +316,12 @@ def _swing_span(parent: Fit, child: Fit, pivot: F64, twist: F64, motion: F64) ->
     return float(np.clip(theta - beta - gamma, SWING_MIN, SWING_MAX))
 
 
-def _diagnostics(mesh: Mesh, doll: Ragdoll, axes: list[F64], rounds: int,
-                 seed: int) -> dict[str, float]:
+def _diagnostics(mesh: Mesh, doll: Ragdoll, axes: list[F64], rounds: int) -> dict[str, float]:
     """Body count, total mass, worst overlaps and vertex coverage (``axes``: each Body.axes)."""
     adjacent = adjacent_pairs(doll)
     worst_far, worst_adj = 0.0, 0.0
     pairs = fitting.near_pairs([_as_fit(x, a) for x, a in zip(doll.bodies, axes, strict=True)])
-    ratios = overlap_ratios(doll.bodies, pairs, samples=OVERLAP_SAMPLES, seed=seed, axes=axes)
+    ratios = overlap_ratios(doll.bodies, pairs, samples=OVERLAP_SAMPLES, axes=axes)
     for (a, b), r in zip(pairs, ratios, strict=True):
         if (a, b) in adjacent:
             worst_adj = max(worst_adj, r)

@@ -44,7 +44,14 @@ SHRINK_STEP = 0.05
 MIN_EXTENT_SHARE = 0.2
 # Area-uniform samples of the rigged surface that bodies are fitted to with the vertices.
 FIT_SURFACE_SAMPLES = 20000
-OVERLAP_SAMPLES = 4096
+# Low-discrepancy volume samples (see shapes.lattice_draws) of a body for its own volume
+# (the space it shares counted in part) and for the diagnostics' overlap ratios, and of the
+# smaller body of a pair for the overlap share that merging and separation test. On the
+# final bodies of the 23 dev models these estimate as closely as 4x as many random samples
+# did (own-volume shares: median error 0.84% either way against 2^17 random samples; pair
+# overlap shares: rms error 1.09% at 256 against 1.18% for 1024 random).
+OVERLAP_SAMPLES = 1024
+PAIR_SAMPLES = 256
 # A limb's core: points within this many mid-bone radii of its bone (drops stray labels).
 CORE_RADIUS_FACTOR = 1.15
 MIN_CORE_POINTS = 16
@@ -101,9 +108,10 @@ class Fit:
         d = self.axes.T @ (np.asarray(u, np.float64) / max(vector_norm(u), EPS))
         return self.shape.support(self.size, d)
 
-    def sample_inside(self, n: int, rng: np.random.Generator) -> F64:
-        """(n, 3) world points uniform inside."""
-        return self.shape.sample_inside(self.size, n, rng) @ self.axes.T + self.centre
+    def volume_points(self, n: int) -> F64:
+        """(n, 3) world points spread evenly inside (see :meth:`Shape.lattice_draws`)."""
+        local = self.shape.place(self.size, self.shape.lattice_draws(n))
+        return local @ self.axes.T + self.centre
 
 
 def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
@@ -369,33 +377,32 @@ def apart(a: Fit, b: Fit) -> bool:
             and clear_of(a.shape, a.size, a.centre, a.axes, b.surface(), lim))
 
 
-def overlap(a: Fit, b: Fit, rng: np.random.Generator) -> float:
-    """Share of OVERLAP_SAMPLES // 4 random points of the smaller body inside the other (the
-    count over the number, as np.mean of the booleans gives it)."""
+def overlap(a: Fit, b: Fit) -> float:
+    """Share of PAIR_SAMPLES volume samples of the smaller body inside the other (the count
+    over the number, as np.mean of the booleans gives it)."""
     small, big = (a, b) if a.volume() <= b.volume() else (b, a)
-    pts = small.sample_inside(OVERLAP_SAMPLES // 4, rng)
+    pts = small.volume_points(PAIR_SAMPLES)
     return int(np.count_nonzero(big.inside(pts))) / len(pts)
 
 
-
-def overlaps(pairs: list[tuple[Fit, Fit]], rng: np.random.Generator) -> list[float]:
-    """:func:`overlap` of each pair in turn, the same draws and numbers (see
-    :func:`samples_inside` and :func:`inside_many`)."""
-    n = OVERLAP_SAMPLES // 4
+def overlaps(pairs: list[tuple[Fit, Fit]]) -> list[float]:
+    """:func:`overlap` of each pair, the same numbers (see :func:`samples_inside` and
+    :func:`inside_many`)."""
+    n = PAIR_SAMPLES
     order = [(a, b) if a.volume() <= b.volume() else (b, a) for a, b in pairs]
-    pts = samples_inside([small for small, _ in order], n, rng)
+    pts = samples_inside([small for small, _ in order], n)
     held = inside_many([(big, p) for (_, big), p in zip(order, pts, strict=True)])
     return [int(np.count_nonzero(h)) / n for h in held]
 
 
-def samples_inside(fits: list[Fit], n: int, rng: np.random.Generator) -> list[F64]:
-    """:meth:`Fit.sample_inside` of n points of each body in turn, the same draws and points;
-    all drawn, then placed at once, when the bodies have one shape."""
+def samples_inside(fits: list[Fit], n: int) -> list[F64]:
+    """:meth:`Fit.volume_points` of n points of each body, the same points; placed at once
+    when the bodies have one shape."""
     if len({f.shape.kind for f in fits}) != 1:
-        return [f.sample_inside(n, rng) for f in fits]
+        return [f.volume_points(n) for f in fits]
     shape = fits[0].shape
-    local = shape.place_many(np.array([f.size for f in fits]), n,
-                             shape.draws_many(len(fits), n, rng))
+    draws = tuple(np.concatenate([d] * len(fits)) for d in shape.lattice_draws(n))
+    local = shape.place_many(np.array([f.size for f in fits]), n, draws)
     return [local[k * n:(k + 1) * n] @ f.axes.T + f.centre for k, f in enumerate(fits)]
 
 

@@ -38,13 +38,13 @@ def overlap_ratio(a: Body, b: Body, *, samples: int, seed: int = 0) -> float:
 
 
 def overlap_ratios(bodies: Sequence[Body], pairs: Sequence[tuple[int, int]], *, samples: int,
-                   seed: int = 0, axes: Sequence[F64] | None = None) -> list[float]:
-    """:func:`overlap_ratio` of each pair of bodies (indices), the same numbers, each body's
-    samples placed (and each body's frame made, unless ``axes`` gives them) once, from
-    random numbers drawn once per shape kind (each body's are a fresh stream of ``seed``)."""
+                   axes: Sequence[F64] | None = None) -> list[float]:
+    """Intersection volume of each pair of bodies (indices) over the smaller one's volume:
+    the share of its ``samples`` low-discrepancy volume samples (:meth:`Shape.lattice_draws`)
+    inside the other, each body's placed (and its frame made, unless ``axes`` gives them)
+    once."""
     frame = {i: bodies[i].axes if axes is None else axes[i] for pair in pairs for i in pair}
     volume = {i: body_volume(bodies[i]) for i in frame}
-    draws: dict[str, tuple[F64, ...]] = {}
     world: dict[int, F64] = {}
     out = []
     for a, b in pairs:
@@ -52,9 +52,8 @@ def overlap_ratios(bodies: Sequence[Body], pairs: Sequence[tuple[int, int]], *, 
         if small not in world:
             body = bodies[small]
             shape = shape_of(body.shape)
-            if body.shape not in draws:
-                draws[body.shape] = shape.draws(samples, np.random.default_rng(seed))
-            world[small] = shape.place(body.size, draws[body.shape]) @ frame[small].T + body.position
+            local = shape.place(body.size, shape.lattice_draws(samples))
+            world[small] = local @ frame[small].T + body.position
         held = inside(shape_of(bodies[big].shape), bodies[big].size, bodies[big].position,
                       frame[big], world[small])
         out.append(int(np.count_nonzero(held)) / len(held))  # np.mean's number

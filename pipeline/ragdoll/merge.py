@@ -23,15 +23,14 @@ MAX_MERGE_ROUNDS = 12
 BRIDGE_OVERLAP = 0.05
 
 
-def swallowed(fits: list[Fit], groups: list[I64], body_parent: I64,
-               rng: np.random.Generator) -> set[int]:
+def swallowed(fits: list[Fit], groups: list[I64], body_parent: I64) -> set[int]:
     """Non-root bodies to merge into their parent's body (see MERGE_OVERLAP)."""
     out = {i for i, g in enumerate(groups) if len(g) < MIN_BODY_POINTS and body_parent[i] >= 0}
     adjacent = {(min(int(p), i), max(int(p), i)) for i, p in enumerate(body_parent) if p >= 0}
     for a, b in near_pairs(fits):
         if a in out or b in out:
             continue
-        share = overlap(fits[a], fits[b], rng)
+        share = overlap(fits[a], fits[b])
         middle = _middle(body_parent, a, b)
         if middle >= 0 and body_parent[middle] >= 0 and share > BRIDGE_OVERLAP:
             out.add(middle)

@@ -43,8 +43,8 @@ MAX_COVER_POINTS = 6000
 NEAR_SLACK = 1e-6
 
 
-def separate_or_weld(fitted: list[Fit], edges: set[tuple[int, int]], cover: F64,
-                      seed: int) -> tuple[list[Fit], int, tuple[LoopConstraint, ...]]:
+def separate_or_weld(fitted: list[Fit], edges: set[tuple[int, int]], cover: F64
+                      ) -> tuple[list[Fit], int, tuple[LoopConstraint, ...]]:
     """Separate the fitted bodies (then regrow them), welding fused pairs instead.
 
     Two non-adjacent bodies that overlap as fitted, and whose separation leaves more than
@@ -57,8 +57,8 @@ def separate_or_weld(fitted: list[Fit], edges: set[tuple[int, int]], cover: F64,
     welds: list[LoopConstraint] = []
     while True:
         fits = [f.copy() for f in fitted]
-        rounds = _separate(fits, edges, cover, seed)
-        _regrow(fits, edges, cover, seed)
+        rounds = _separate(fits, edges, cover)
+        _regrow(fits, edges, cover)
         weld = _fused_pair(fitted, fits, edges, cover) if len(welds) < MAX_WELDS else None
         if weld is None:
             return fits, rounds, tuple(welds)
@@ -92,14 +92,13 @@ def _fused_pair(fitted: list[Fit], fits: list[Fit], edges: set[tuple[int, int]],
     return None
 
 
-def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: int) -> int:
+def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64) -> int:
     """Shrink bodies until non-adjacent ones are apart and adjacent ones overlap little.
 
     Of each offending pair, the body whose cut uncovers fewer of the ``cover`` points (those
     no other body holds) is cut; the smaller one on a tie.
     """
     adjacent = {(min(a, b), max(a, b)) for a, b in edges}
-    rng = np.random.default_rng(seed)
     held = np.array([f.level(cover) <= 1.0 + COVERAGE_GROW for f in fits])
     seen: dict[tuple[bytes, bytes], bool] = {}  # apart() of pairs of body states tested
 
@@ -112,7 +111,7 @@ def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: in
     for rounds in range(MAX_SHRINK_ROUNDS):
         pairs = near_pairs(fits)
         jointed = [(a, b) for a, b in pairs if (a, b) in adjacent]
-        share = dict(zip(jointed, overlaps([(fits[a], fits[b]) for a, b in jointed], rng),
+        share = dict(zip(jointed, overlaps([(fits[a], fits[b]) for a, b in jointed]),
                          strict=True))
         offenders = [
             (a, b) for a, b in pairs
@@ -134,7 +133,7 @@ def _state(f: Fit) -> bytes:
     return f.shape.kind.encode() + f.axes.tobytes() + f.centre.tobytes() + f.size.tobytes()
 
 
-def _regrow(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: int) -> None:
+def _regrow(fits: list[Fit], edges: set[tuple[int, int]], cover: F64) -> None:
     """Grow bodies toward the cover points none holds, wherever they stay separated.
 
     Separation cuts bodies back and can leave mesh between them uncovered; a neighbour may
@@ -143,7 +142,6 @@ def _regrow(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: int)
     bodies and within the adjacent overlap limit.
     """
     adjacent = {(min(a, b), max(a, b)) for a, b in edges}
-    rng = np.random.default_rng(seed)
     for _ in range(MAX_REGROW_ROUNDS):
         levels = np.array([f.level(cover) for f in fits])
         miss = (levels > 1.0 + COVERAGE_GROW).all(axis=0)
@@ -154,22 +152,21 @@ def _regrow(fits: list[Fit], edges: set[tuple[int, int]], cover: F64, seed: int)
         for i in (int(k) for k in np.unique(nearest)):
             trial = fits[i].copy()
             grow(trial, cover[miss][nearest == i])
-            if _keeps_apart(trial, i, fits, adjacent, rng):
+            if _keeps_apart(trial, i, fits, adjacent):
                 fits[i] = trial
                 grew = True
         if not grew:
             return
 
 
-def _keeps_apart(trial: Fit, i: int, fits: list[Fit], adjacent: set[tuple[int, int]],
-                 rng: np.random.Generator) -> bool:
+def _keeps_apart(trial: Fit, i: int, fits: list[Fit], adjacent: set[tuple[int, int]]) -> bool:
     """True when ``trial`` in place of body i keeps every separation rule."""
     gap = 1.0 + SEPARATION_GAP
     for j, g in enumerate(fits):
         if j == i or vector_norm(g.centre - trial.centre) > (trial.reach() + g.reach()) * gap:
             continue
         if (min(i, j), max(i, j)) in adjacent:
-            if overlap(trial, g, rng) > ADJACENT_OVERLAP_LIMIT:
+            if overlap(trial, g) > ADJACENT_OVERLAP_LIMIT:
                 return False
         elif not apart(trial, g):
             return False

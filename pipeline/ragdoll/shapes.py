@@ -8,6 +8,7 @@ ever results from a capsule with no cylinder left (:meth:`Capsule.finish`).
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from typing import ClassVar
@@ -22,6 +23,9 @@ EPS = 1e-12
 SURFACE_SAMPLES = 700
 # A capsule whose half-height is at most this share of its radius is a sphere.
 SPHERE_SHARE = 1e-3
+# Volume samples (see lattice_draws): dimensions of the low-discrepancy sequence (three for
+# the unit ball, three more for a capsule's or box's own numbers).
+LATTICE_DIMS = 6
 # A point of level <= 1 lies within its body's reach; inside() computes levels only for the
 # points within the reach grown by this share (far above the rounding of the distances).
 REACH_SLACK = 1e-9
@@ -113,6 +117,35 @@ def _to_ball(normal: F64, radii: F64) -> F64:
     return normal
 
 
+def _kronecker(n: int, d: int) -> F64:
+    """(n, d) points of the R_d Kronecker sequence in the unit cube (frac(0.5 + k alpha),
+    k = 1..n, alpha the powers of the inverse of the root of x^(d+1) = x + 1): evenly spread
+    in every dimension and every projection, by exact float arithmetic only."""
+    g = 2.0
+    for _ in range(64):  # Newton's iteration, converged well before its end
+        g -= (g ** (d + 1) - g - 1.0) / ((d + 1) * g**d - 1.0)
+    alpha = (1.0 / g) ** np.arange(1, d + 1, dtype=np.float64)
+    k = np.arange(1, n + 1, dtype=np.float64)[:, None]
+    return np.asarray((0.5 + k * alpha) % 1.0, np.float64)
+
+
+@functools.cache
+def _lattice(n: int) -> F64:
+    """(n, LATTICE_DIMS) points of the Kronecker sequence whose first three coordinates,
+    mapped to [-1, 1]^3, lie in the unit ball (the first n such), mapped so; read-only."""
+    m = 2 * n + 64
+    while True:
+        u = _kronecker(m, LATTICE_DIMS)
+        ball = u[:, :3] * 2.0 - 1.0
+        x, y, z = ball[:, 0], ball[:, 1], ball[:, 2]
+        keep = x * x + y * y + z * z <= 1.0
+        if int(keep.sum()) >= n:
+            out: F64 = np.concatenate([ball, u[:, 3:]], axis=1)[keep][:n]
+            out.setflags(write=False)
+            return out
+        m *= 2
+
+
 class Shape(ABC):
     """A solid body shape centred at its local origin. Subclasses set ``kind`` and define
     every abstract method."""
@@ -152,14 +185,15 @@ class Shape(ABC):
         in the unit ball (the same stream for every shape kind)."""
         return (_unit_ball(n, rng),)
 
+    def lattice_draws(self, n: int) -> tuple[F64, ...]:
+        """The numbers :meth:`place` makes n volume samples of, as :meth:`draws` gives them,
+        from a fixed low-discrepancy set (:func:`_lattice`) instead of random numbers:
+        Monte Carlo volume and overlap estimates converge faster and are deterministic."""
+        return (_lattice(n)[:, :3],)
+
     @abstractmethod
     def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
         """The samples :meth:`draws` stand for, inside a body of this size (local frame)."""
-
-    def draws_many(self, k: int, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
-        """k successive :meth:`draws` of n samples each (the same numbers), stacked."""
-        each = [self.draws(n, rng) for _ in range(k)]
-        return tuple(np.concatenate(parts) for parts in zip(*each, strict=True))
 
     def place_many(self, sizes: F64, n: int, draws: tuple[F64, ...]) -> F64:
         """:meth:`place` of each run of n stacked draws in a body of its size (k, p)."""
@@ -313,6 +347,10 @@ class Box(Shape):
     def draws(self, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
         return _unit_ball(n, rng), rng.random((n, 3))  # the ball: the same stream for every kind
 
+    def lattice_draws(self, n: int) -> tuple[F64, ...]:
+        u = _lattice(n)
+        return u[:, :3], u[:, 3:6]
+
     def place(self, size: F64, draws: tuple[F64, ...]) -> F64:
         return (draws[1] * 2.0 - 1.0) * size
 
@@ -373,11 +411,9 @@ class Capsule(Shape):
         """The unit ball, then which points lie in the cylinder, their radii and heights."""
         return _unit_ball(n, rng), rng.random(n), rng.random(n), rng.random(n)
 
-    def draws_many(self, k: int, n: int, rng: np.random.Generator) -> tuple[F64, ...]:
-        raw = [(*_ball_draws(n, rng), rng.random(n), rng.random(n), rng.random(n))
-               for _ in range(k)]
-        normal, radii, part, radial, heights = (np.concatenate(x) for x in zip(*raw, strict=True))
-        return _to_ball(normal, radii), part, radial, heights
+    def lattice_draws(self, n: int) -> tuple[F64, ...]:
+        u = _lattice(n)
+        return u[:, :3], u[:, 3], u[:, 4], u[:, 5]
 
     def place_many(self, sizes: F64, n: int, draws: tuple[F64, ...]) -> F64:
         r = np.repeat(np.asarray(sizes, np.float64)[:, 0], n)

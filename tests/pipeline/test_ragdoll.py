@@ -115,6 +115,39 @@ def test_surface_level_volume_and_inertia_agree(shape: str, size: list[float]) -
     assert np.linalg.norm(surface, axis=1).max() == pytest.approx(solid.radius(s), rel=0.01)
 
 
+@pytest.mark.parametrize("shape,size", [("capsule", [0.2, 0.5]), ("ellipsoid", [0.3, 0.6, 0.2]),
+                                        ("box", [0.3, 0.6, 0.2]), ("sphere", [0.4])])
+def test_lattice_volume_samples_fill_the_body_evenly(shape: str, size: list[float]) -> None:
+    s = np.array(size)
+    solid = ragdoll.shape_of(shape)
+    pts = solid.place(s, solid.lattice_draws(1024))
+    assert pts.shape == (1024, 3)
+    assert np.all(solid.level(s, pts) <= 1.0 + 1e-12)
+    assert np.array_equal(pts, solid.place(s, solid.lattice_draws(1024)))  # fixed
+    # centred, with the solid's second moments (its unit-mass inertia) within 1.5%
+    assert np.abs(pts.mean(axis=0)).max() < 0.01 * solid.radius(s)
+    moments = np.array([(pts[:, [1, 2]] ** 2).sum(1).mean(), (pts[:, [0, 2]] ** 2).sum(1).mean(),
+                        (pts[:, [0, 1]] ** 2).sum(1).mean()])
+    assert np.allclose(moments, solid.principal_inertia(s, 1.0), rtol=0.015)
+
+
+def test_lattice_overlap_share_is_closer_than_random_samples() -> None:
+    # a unit ball and a box covering its part beyond 0.25 along a turning direction: the
+    # share is the cap's volume (pi (1 - d)^2 (2 + d) / 3, d = 0.25) over the ball's
+    from autoragdoll.pipeline.ragdoll.fit import PAIR_SAMPLES, Fit, overlap
+    ball = Fit(ragdoll.shape_of("sphere"), np.eye(3), np.zeros(3), np.ones(1), np.ones(1))
+    exact = 0.75**2 * 2.25 / 4.0
+    rng = np.random.default_rng(3)
+    lattice, random = [], []
+    for turn in Rotation.random(24, random_state=5).as_matrix():
+        box = Fit(ragdoll.shape_of("box"), turn, turn @ [1.25, 0.0, 0.0], np.ones(3), np.ones(3))
+        lattice.append(overlap(ball, box) - exact)
+        pts = ball.shape.sample_inside(ball.size, PAIR_SAMPLES, rng)
+        random.append(float(box.inside(pts).mean()) - exact)
+    assert np.sqrt(np.mean(np.square(lattice))) < 0.7 * np.sqrt(np.mean(np.square(random)))
+    assert np.abs(lattice).max() < np.abs(random).max()
+
+
 def test_mass_follows_density_or_total_mass() -> None:
     mesh, skel = _case("humanoid")
     default = _doll("humanoid", "capsule")
