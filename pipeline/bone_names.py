@@ -2,7 +2,7 @@
 
 Template joints are keyed by their role: a VRM humanBone ("hips", "leftUpperArm"), an end
 joint ("headEnd", "leftHandEnd", "leftToesEnd", "leftFootEnd"), or a quadruped role
-(:data:`autoragdoll.pipeline.quadruped_template.ROLES`). Joints with no role (extra limbs:
+(listed in :mod:`autoragdoll.pipeline.quadruped_template`). Joints with no role (extra limbs:
 tails on a biped, ears, props) keep their standard names under every scheme.
 """
 

@@ -19,8 +19,9 @@ from autoragdoll.pipeline.results import I64, Ragdoll, Skeleton, SkinWeights, fr
 
 
 def tip_joints(skel: Skeleton) -> I64:
-    """(t,) int64 indices of the chain-end joints: leaves that drive no vertex, own no body
-    and close no loop. The root is never one."""
+    """(t,) int64 indices of the chain-end joints: leaves that drive no vertex, own no body,
+    close no loop and have no template role (a quadruped's toe, its ground contact, has one).
+    The root is never one."""
     parents = np.asarray(skel.parents, np.int64)
     has_child = np.zeros(len(parents), bool)
     has_child[parents[parents >= 0]] = True
@@ -29,6 +30,8 @@ def tip_joints(skel: Skeleton) -> I64:
     keep[np.asarray(skel.vertex_joint, np.int64)] = True
     for a, b in skel.loops:
         keep[[a, b]] = True
+    roles = {*skel.humanoid.values(), *skel.quadruped.values()}
+    keep[[i for i, n in enumerate(skel.names) if n in roles]] = True
     return np.flatnonzero(~keep).astype(np.int64)
 
 

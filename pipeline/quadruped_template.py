@@ -11,8 +11,10 @@ points from the pelvis to the chest; the animal's left is ``up x forward``.
 Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
 ``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail``, ``tail_mid``, and for each
 leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
-or shoulder), ``<leg>_lower`` (knee, hock or elbow), ``<leg>_foot`` (fetlock, ankle or wrist).
-Tips, not in the map (written only with the end_joints option): ``head_end``, ``tail_end``, ``<leg>_end``.
+or shoulder), ``<leg>_lower`` (knee, hock or elbow), ``<leg>_foot`` (fetlock, ankle or wrist)
+and ``<leg>_toe`` (where the hoof or paw meets the ground: the leg's tip, kept as a joint, as
+quadruped rigs keep it for foot contact and IK). Tips, not in the map (written only with the
+end_joints option): ``head_end`` and ``tail_end``.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ UPPER_DEPTH = 0.3  # upper joints this many body radii below the body joint they
 THIGH_SHARE = 0.5  # the leg's place along the body is measured above this share of its height
 LEG_SIDE_SHARE = 0.6  # the leg's lateral line is measured below this share of its hip height
 LEGS = ("front_left", "front_right", "hind_left", "hind_right")
-ENDS = frozenset({"head_end", "tail_end", *(f"{leg}_end" for leg in LEGS)})
+ENDS = frozenset({"head_end", "tail_end"})
 
 
 def build(mesh: Mesh, curve: CurveSkeleton,
@@ -62,34 +64,83 @@ def build(mesh: Mesh, curve: CurveSkeleton,
     ground, height = float(h.min()), max(float(np.ptp(h)), 1e-12)
     extent = float(np.ptp(verts, axis=0).max())
     leaves = [int(n) for n in g.nodes if g.degree(n) == 1]
-    feet = _feet(curve, leaves, up, ground, height, CONTACT_APART * max(extent, height), loops)
-    if len(feet) != 4 or not all(nx.has_path(g, feet[0], f) for f in feet[1:]):
+    feet, copies = _feet(curve, leaves, up, ground, height, CONTACT_APART * max(extent, height),
+                         loops)
+    legs = [leg for four in itertools.combinations(feet, 4)
+            if set(feet) - set(four) <= copies  # a split leg's copy may be one too many
+            and (leg := _legs(g, curve, list(four))) is not None]
+    if not legs:
         return None
-    steiner = set().union(*(nx.shortest_path(g, a, b, weight="length")
-                            for a, b in itertools.combinations(feet, 2)))
-    sub = g.subgraph(steiner)
-    roots = {f: _root(g, sub, f, feet) for f in feet}
-    pairs = min((((feet[0], x), tuple(y for y in feet[1:] if y != x)) for x in feet[1:]),
-                key=lambda pr: _pair_cost(curve, roots, pr))
+    roots, pairs = min(legs, key=lambda rp: (round(_pair_cost(curve, rp[0], rp[1]), 9),
+                                             _feet_apart(curve, rp[1])))
     ends = [_outer_root(g, curve, roots, pair, other) for pair, other in
             ((pairs[0], pairs[1]), (pairs[1], pairs[0]))]
-    if ends[0] == ends[1]:
-        return None
     others = [n for n in leaves if n not in feet]
     dist = [nx.single_source_dijkstra_path_length(g, e, weight="length") for e in ends]
     heads = [n for n in others if n in dist[0] and float(np.min([d[n] for d in dist])) >= MIN_TAIL * height]
     if not heads:
         return None
     top = max(heads, key=lambda n: (float(curve.nodes[n] @ up), -n))
-    front = 0 if dist[0][top] < dist[1][top] else 1
+    side = _Sides(curve, up, pairs, ends, dist, top)
+    front = side.front
     hind_end, front_end = ends[1 - front], ends[front]
     hind_pair, front_pair = pairs[1 - front], pairs[front]
-    head = _snout(curve, [n for n in heads if dist[front][n] < dist[1 - front][n]] or [top],
-                  curve.nodes[front_end] - curve.nodes[hind_end], up)
-    tails = [n for n in heads if n != head and dist[1 - front][n] < dist[front][n]]
+    head = _snout(curve, [n for n in heads if side.ahead(n)] or [top], side.body, up)
+    tails = [n for n in heads if n != head and not side.ahead(n)]
     tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
     return _assemble(mesh, g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
                      tail)
+
+
+def _feet_apart(curve: CurveSkeleton, pairs: tuple[tuple[int, ...], tuple[int, ...]]) -> float:
+    """How far apart each pair's two feet stand, summed (side by side is nearest)."""
+    return sum(float(np.linalg.norm(curve.nodes[a] - curve.nodes[b])) for a, b in pairs)
+
+
+@dataclass(frozen=True, slots=True)
+class _Sides:
+    """Which leg pair is the front one, and which leaves are on its side. The pairs' outer
+    roots (``ends``) tell by path length; when one junction holds all four legs (a compact
+    body) the ends coincide, and the pairs' feet tell by place along the body instead."""
+
+    curve: CurveSkeleton
+    up: F64
+    pairs: tuple[tuple[int, ...], tuple[int, ...]]
+    ends: list[int]
+    dist: list[dict[int, float]]
+    top: int  # the highest leaf: the front side's
+
+    @property
+    def compact(self) -> bool:
+        return self.ends[0] == self.ends[1]
+
+    def _mids(self) -> list[F64]:
+        return [np.mean([self.curve.nodes[f] for f in pr], axis=0) for pr in self.pairs]
+
+    @property
+    def front(self) -> int:
+        if not self.compact:
+            return 0 if self.dist[0][self.top] < self.dist[1][self.top] else 1
+        gaps = [row_norms(horizontal(self.curve.nodes[self.top] - m, self.up)[None])[0]
+                for m in self._mids()]
+        return int(np.argmin(gaps))
+
+    @property
+    def body(self) -> F64:
+        """(3,) from the hind end towards the front end."""
+        f = self.front
+        if not self.compact:
+            return np.asarray(self.curve.nodes[self.ends[f]] - self.curve.nodes[self.ends[1 - f]])
+        mids = self._mids()
+        return np.asarray(mids[f] - mids[1 - f])
+
+    def ahead(self, n: int) -> bool:
+        """Whether leaf ``n`` is on the front side."""
+        f = self.front
+        if not self.compact:
+            return self.dist[f][n] < self.dist[1 - f][n]
+        mids = self._mids()
+        return float((self.curve.nodes[n] - 0.5 * (mids[0] + mids[1])) @ self.body) > 0.0
 
 
 def _snout(curve: CurveSkeleton, cands: list[int], body: F64, up: F64) -> int:
@@ -102,9 +153,10 @@ def _snout(curve: CurveSkeleton, cands: list[int], body: F64, up: F64) -> int:
 
 
 def _feet(curve: CurveSkeleton, leaves: list[int], up: F64, ground: float, height: float,
-          tol: float, loops: tuple[tuple[int, int], ...] = ()) -> list[int]:
+          tol: float, loops: tuple[tuple[int, int], ...] = ()) -> tuple[list[int], set[int]]:
     """The lowest leaf of each separate ground contact, the copies of split legs, and the
-    second end of a loop cut where two feet touch."""
+    second end of a loop cut where two feet touch; and which of them are such copies or
+    second ends (a leg seen split may be two legs, or one with another behind it)."""
     low = sorted((n for n in leaves if curve.nodes[n] @ up <= ground + GROUND_ZONE * height),
                  key=lambda n: (float(curve.nodes[n] @ up), n))
     copies = {int(new) for new, _ in curve.node_copies}
@@ -114,7 +166,22 @@ def _feet(curve: CurveSkeleton, leaves: list[int], up: F64, ground: float, heigh
         if n in copies or all(np.linalg.norm(curve.nodes[n] - curve.nodes[m]) >= tol
                               for m in feet if m not in copies):
             feet.append(n)
-    return feet
+    return feet, copies & set(feet)
+
+
+def _legs(g: nx.Graph, curve: CurveSkeleton, feet: list[int]
+          ) -> tuple[dict[int, int], tuple[tuple[int, ...], tuple[int, ...]]] | None:
+    """Each foot's root on the body and the feet's best split into two pairs (nearest roots,
+    then feet side by side), or None when the four feet are not all connected."""
+    if not all(nx.has_path(g, feet[0], f) for f in feet[1:]):
+        return None
+    steiner = set().union(*(nx.shortest_path(g, a, b, weight="length")
+                            for a, b in itertools.combinations(feet, 2)))
+    sub = g.subgraph(steiner)
+    roots = {f: _root(g, sub, f, feet) for f in feet}
+    pairs = min((((feet[0], x), tuple(y for y in feet[1:] if y != x)) for x in feet[1:]),
+                key=lambda pr: (round(_pair_cost(curve, roots, pr), 9), _feet_apart(curve, pr)))
+    return roots, pairs
 
 
 def _root(g: nx.Graph, sub: nx.Graph, foot: int, feet: list[int]) -> int:
@@ -148,7 +215,8 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
               front_end: int, hind_pair: tuple[int, ...], front_pair: tuple[int, ...],
               head: int, tail: int | None) -> Template:
     """Template joints in parent-first order, and the curve branches each chain claims."""
-    body = limb_path(g, curve, hind_end, front_end)
+    body = (limb_path(g, curve, hind_end, front_end) if hind_end != front_end
+            else _across(g, curve, hind_end, hind_pair, front_pair, up))
     forward = unit(horizontal(body.points[-1] - body.points[0], up))
     left = unit(np.cross(up, forward))
     centre = body.at(0.5 * float(body.arc[-1]))
@@ -184,8 +252,8 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
             for k, p in _place_leg(lp, up, ground, pos[base], left).items():
                 pos[f"{leg}_{k}"] = p
             parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
-                           f"{leg}_foot": f"{leg}_lower", f"{leg}_end": f"{leg}_foot"})
-            chains[leg] = [base, f"{leg}_upper", f"{leg}_lower", f"{leg}_foot", f"{leg}_end"]
+                           f"{leg}_foot": f"{leg}_lower", f"{leg}_toe": f"{leg}_foot"})
+            chains[leg] = [base, f"{leg}_upper", f"{leg}_lower", f"{leg}_foot", f"{leg}_toe"]
             paths.append((leg, lp))
     bones = list(pos)
     index = {b: i for i, b in enumerate(bones)}
@@ -226,6 +294,28 @@ class _BackLine:
         return p + max(target - float(p @ self.up), 0.0) * self.up
 
 
+def _across(g: nx.Graph, curve: CurveSkeleton, node: int, hind: tuple[int, ...],
+            front: tuple[int, ...], up: F64, samples: int = 16) -> LimbPath:
+    """A straight body through junction ``node``, which holds all four legs: from over the
+    hind feet to over the front feet, at the junction's height, with its radius."""
+    c = np.asarray(curve.nodes[node], np.float64)
+    a, z = (c + horizontal(np.mean([curve.nodes[f] for f in pr], axis=0) - c, up)
+            for pr in (hind, front))
+    t = np.linspace(0.0, 1.0, samples)[:, None]
+    return LimbPath(a + t * (z - a), np.full(samples, _node_radius(g, curve, node)), [], [node],
+                    [0])
+
+
+def _node_radius(g: nx.Graph, curve: CurveSkeleton, node: int) -> float:
+    """The axis radius at ``node``: the largest of its branches' radii at that end."""
+    rads = [0.0]
+    for _, _, b in g.edges(node, data="branch"):
+        r = np.asarray(curve.branch_radius[int(b)], np.float64)
+        if len(r):
+            rads.append(float(r[0] if int(curve.branch_nodes[int(b), 0]) == node else r[-1]))
+    return max(rads)
+
+
 def _root_arc(path: LimbPath, limit: float) -> float:
     """Arc length where ``path`` leaves the body: its first point farther from its start than
     the axis radius there (at most ``limit``)."""
@@ -235,7 +325,7 @@ def _root_arc(path: LimbPath, limit: float) -> float:
 
 
 def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64) -> dict[str, F64]:
-    """Upper (hip or shoulder), lower and foot joints and the tip of a leg path running
+    """Upper (hip or shoulder), lower, foot and toe (the tip) joints of a leg path running
     body -> foot. The upper joint is the leg's root inside the body: ``UPPER_DEPTH`` body
     radii (the axis radius where the leg joins) below the body joint it hangs from (never
     below where the leg leaves the body), on the leg's own line: the median lateral offset
@@ -261,6 +351,6 @@ def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64) -> d
     foot = point_at_height(limb, ground + FOOT_SHARE * (upper_h - ground), up)
     s1 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - foot, axis=1)))])
     lower = middle(limb, s0, s1, KNEE_SHARE) if s1 > s0 else limb.at(0.5 * float(limb.arc[-1]))
-    end = limb.points[-1]
-    end = end + float((foot - end) @ left) * left  # a hidden leg's tip node is its twin's
-    return {"upper": upper, "lower": lower, "foot": foot, "end": end}
+    toe = limb.points[-1]
+    toe = toe + float((foot - toe) @ left) * left  # a hidden leg's tip node is its twin's
+    return {"upper": upper, "lower": lower, "foot": foot, "toe": toe}

@@ -43,7 +43,10 @@ def test_default_rig_has_no_tip_joints(name: str) -> None:
     skel, doll = res.skeleton, res.ragdoll
     assert len(tip_joints(skel)) == 0
     driving = set(np.unique(skel.vertex_joint).tolist()) | {b.joint for b in doll.bodies}
-    assert set(leaves(skel)) <= driving  # every leaf moves mesh or a body
+    roles = {skel.names.index(v) for v in skel.quadruped.values()}  # a quadruped's toes
+    assert set(leaves(skel)) <= driving | roles  # every leaf moves mesh or a body, or has a role
+    toes = [skel.names[j] for j in leaves(skel) if skel.names[j].endswith("_toe")]
+    assert len(toes) == (4 if name == "quadruped" else 0) and set(toes) <= set(skel.quadruped)
     assert not any(n.endswith("_end") for n in skel.names)
     assert all(v in skel.names for v in (*skel.humanoid.values(), *skel.quadruped.values()))
     assert skel.diagnostics["joints"] == len(skel.names)
@@ -53,7 +56,8 @@ def test_default_rig_has_no_tip_joints(name: str) -> None:
 def test_end_joints_option_keeps_the_tips_and_changes_nothing_else(name: str) -> None:
     short, full = _figure(name, False), _figure(name, True)
     tips = tip_joints(full.skeleton)
-    assert len(tips) == len(leaves(full.skeleton)) >= 3  # every chain had its tip
+    toes = [n for n in full.skeleton.names if n.endswith("_toe")]  # a quadruped's ground contacts
+    assert len(tips) == len(leaves(full.skeleton)) - len(toes) >= 2  # every chain had its tip
     assert len(full.skeleton.names) == len(short.skeleton.names) + len(tips)
     assert short.skeleton.diagnostics["end_joints_dropped"] == len(tips)
     where = {n: i for i, n in enumerate(full.skeleton.names)}
