@@ -120,11 +120,15 @@ def _to_ball(normal: F64, radii: F64) -> F64:
 def _kronecker(n: int, d: int) -> F64:
     """(n, d) points of the R_d Kronecker sequence in the unit cube (frac(0.5 + k alpha),
     k = 1..n, alpha the powers of the inverse of the root of x^(d+1) = x + 1): evenly spread
-    in every dimension and every projection, by exact float arithmetic only."""
+    in every dimension and every projection. Products, sums and quotients only (no pow), so
+    every IEEE machine computes the same points."""
     g = 2.0
     for _ in range(64):  # Newton's iteration, converged well before its end
-        g -= (g ** (d + 1) - g - 1.0) / ((d + 1) * g**d - 1.0)
-    alpha = (1.0 / g) ** np.arange(1, d + 1, dtype=np.float64)
+        power = 1.0
+        for _ in range(d):
+            power *= g  # g^d
+        g -= (power * g - g - 1.0) / ((d + 1) * power - 1.0)
+    alpha = np.cumprod(np.full(d, 1.0 / g))  # (1/g)^1 .. (1/g)^d, multiplied in turn
     k = np.arange(1, n + 1, dtype=np.float64)[:, None]
     return np.asarray((0.5 + k * alpha) % 1.0, np.float64)
 
