@@ -5,7 +5,9 @@ up by where they join the body: the pair nearer the head are the front legs. The
 between the two pairs' roots (pelvis at the hind pair, chest at the front pair; these, the
 tail's root and the legs' roots are raised to the body's middle, a body radius under the
 back, from the low junctions where the legs meet the axis), the head is
-the highest other leaf (at the front end), the tail the longest one at the hind end. Forward
+the highest other leaf (at the front end), the tail the longest one at the hind end; when
+that tail is much the thicker of the two (a pig's curled tail stands higher than its head),
+the two ends swap. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
 
 Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
@@ -44,6 +46,7 @@ NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
 # pelvis; at most this share of the path), tail_mid halfway from there to the tip.
 TAIL_SHARES = (0.3, 0.5)
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
+THICKER = 1.2  # a "tail" this many times the head's median radius is the head (the facing flips)
 FOOT_SHARE = 0.2  # the foot joint at this share of the hip's height above the ground
 KNEE_SHARE = 0.5
 UPPER_DEPTH = 0.3  # upper joints this many body radii below the body joint they hang from
@@ -81,13 +84,17 @@ def build(mesh: Mesh, curve: CurveSkeleton,
     if not heads:
         return None
     top = max(heads, key=lambda n: (float(curve.nodes[n] @ up), -n))
-    side = _Sides(curve, up, pairs, ends, dist, top)
-    front = side.front
-    hind_end, front_end = ends[1 - front], ends[front]
-    hind_pair, front_pair = pairs[1 - front], pairs[front]
-    head = _snout(curve, [n for n in heads if side.ahead(n)] or [top], side.body, up)
-    tails = [n for n in heads if n != head and not side.ahead(n)]
-    tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
+    for flip in (False, True):
+        side = _Sides(curve, up, pairs, ends, dist, top, flip)
+        front = side.front
+        hind_end, front_end = ends[1 - front], ends[front]
+        hind_pair, front_pair = pairs[1 - front], pairs[front]
+        head = _snout(curve, [n for n in heads if side.ahead(n)] or [top], side.body, up)
+        tails = [n for n in heads if n != head and not side.ahead(n)]
+        tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
+        if flip or tail is None or (_thickness(g, curve, hind_end, tail)
+                                    < THICKER * _thickness(g, curve, front_end, head)):
+            break  # else the "tail" is much the thicker: it is the head and neck
     return _assemble(mesh, g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
                      tail)
 
@@ -108,7 +115,8 @@ class _Sides:
     pairs: tuple[tuple[int, ...], tuple[int, ...]]
     ends: list[int]
     dist: list[dict[int, float]]
-    top: int  # the highest leaf: the front side's
+    top: int  # the highest leaf: the front side's (unless ``flip``)
+    flip: bool = False
 
     @property
     def compact(self) -> bool:
@@ -120,10 +128,12 @@ class _Sides:
     @property
     def front(self) -> int:
         if not self.compact:
-            return 0 if self.dist[0][self.top] < self.dist[1][self.top] else 1
-        gaps = [row_norms(horizontal(self.curve.nodes[self.top] - m, self.up)[None])[0]
-                for m in self._mids()]
-        return int(np.argmin(gaps))
+            near = 0 if self.dist[0][self.top] < self.dist[1][self.top] else 1
+        else:
+            gaps = [row_norms(horizontal(self.curve.nodes[self.top] - m, self.up)[None])[0]
+                    for m in self._mids()]
+            near = int(np.argmin(gaps))
+        return 1 - near if self.flip else near
 
     @property
     def body(self) -> F64:
@@ -141,6 +151,11 @@ class _Sides:
             return self.dist[f][n] < self.dist[1 - f][n]
         mids = self._mids()
         return float((self.curve.nodes[n] - 0.5 * (mids[0] + mids[1])) @ self.body) > 0.0
+
+
+def _thickness(g: nx.Graph, curve: CurveSkeleton, a: int, z: int) -> float:
+    """The median axis radius along the path from node ``a`` to leaf ``z``."""
+    return float(np.median(limb_path(g, curve, a, z).radius))
 
 
 def _snout(curve: CurveSkeleton, cands: list[int], body: F64, up: F64) -> int:

@@ -1,5 +1,5 @@
-"""The quadruped template on hand-made lifted axes: a compact body whose one junction holds
-all four legs, and a split leg's copy that is one foot too many."""
+"""The quadruped template on hand-made lifted axes (a compact body whose one junction holds
+all four legs, a split leg's copy that is one foot too many) and its facing."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import numpy as np
 import trimesh
 
 from autoragdoll.pipeline import quadruped_template
+from autoragdoll.pipeline.options import PipelineOptions
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import CurveSkeleton, Mesh
 from autoragdoll.pipeline.samples import Sample, to_mesh
 from tests.pipeline.test_short_legs import _capsule
@@ -86,3 +88,22 @@ def test_a_split_legs_copy_that_makes_a_fifth_foot_is_left_out() -> None:
     assert {n for n in tpl.bones if n.endswith("_toe")} == {
         f"{w}_{s}_toe" for w in ("front", "hind") for s in ("left", "right")}
     assert pos["front_left_toe"][0] > 0.3 and pos["hind_left_toe"][0] < -0.4
+
+
+def test_a_thin_tail_standing_above_the_head_does_not_turn_the_animal_round() -> None:
+    """A pig: its big head hangs low at +X and its thin tail curls up above its back. The
+    highest leaf is the tail's, but the head's end is much the thicker, so the front is +X."""
+    body = _capsule((-0.5, 0.75, 0.0), (0.5, 0.75, 0.0), 0.3)
+    legs = [_capsule((x, 0.5, z), (x, 0.08, z), 0.08) for x in (-0.45, 0.45) for z in (-0.18, 0.18)]
+    head = trimesh.creation.icosphere(subdivisions=3, radius=0.28).apply_translation((0.95, 0.7, 0.0))
+    tail = [_capsule((-0.75, 0.85, 0.0), (-0.9, 1.15, 0.0), 0.035),
+            _capsule((-0.9, 1.15, 0.0), (-0.8, 1.35, 0.0), 0.035)]
+    pig = trimesh.boolean.union([body, *legs, head, *tail], engine="manifold")
+    res = run_pipeline(MeshSource(pig.export(file_type="glb"), "glb"),
+                       PipelineOptions(physics_preview=False))
+    skel = res.skeleton
+    assert skel.classification == "quadruped", res.diagnostics["skeleton"]["classification"]
+    assert skel.forward is not None and skel.forward @ np.array([1.0, 0.0, 0.0]) > 0.95
+    pos = {role: skel.positions[skel.names.index(name)] for role, name in skel.quadruped.items()}
+    assert pos["head"][0] > 0.6 and pos["front_left_foot"][0] > pos["hind_left_foot"][0]
+    assert pos["front_left_foot"][2] < 0 < pos["front_right_foot"][2]  # left is up x forward
