@@ -293,34 +293,30 @@ def sample_triangles(tri: F64, areas: F64, count: int, rng: np.random.Generator
 
     Deterministic for a seeded ``rng``: one draw picks the triangles, one the barycentrics.
     """
-    return _sample(lambda idx: tri[idx], len(tri), areas, count, rng)
+    return _sample(lambda idx, c, k: tri[idx, c, k], len(tri), areas, count, rng)
 
 
 def sample_corners(corner: list[list[F64]], areas: F64, count: int, rng: np.random.Generator
                    ) -> tuple[F64, I64]:
     """:func:`sample_triangles` of the triangles of :func:`corners` (the same points),
     gathering only the sampled faces' corners."""
-    def drawn(idx: I64) -> F64:
-        out = np.empty((len(idx), 3, 3))
-        for c in range(3):
-            for k in range(3):
-                out[:, c, k] = corner[c][k][idx]
-        return out
-
-    return _sample(drawn, len(corner[0][0]), areas, count, rng)
+    return _sample(lambda idx, c, k: corner[c][k][idx], len(corner[0][0]), areas, count, rng)
 
 
-def _sample(triangles: Any, m: int, areas: F64, count: int, rng: np.random.Generator
+def _sample(coordinate: Any, m: int, areas: F64, count: int, rng: np.random.Generator
             ) -> tuple[F64, I64]:
-    """The draws of :func:`sample_triangles` over m triangles; ``triangles(idx)`` gives the
-    (count, 3, 3) corners of the drawn ones."""
+    """The draws of :func:`sample_triangles` over m triangles; ``coordinate(idx, c, k)``
+    gives coordinate k of corner c of the drawn ones. Each coordinate is computed on its own
+    contiguous arrays, with the products and sums a (count, 3, 3) corner array would take."""
     cdf = np.cumsum(areas)
     idx = np.minimum(_search_right(cdf, rng.random(count) * cdf[-1]), m - 1)
     r1, r2 = rng.random((2, count))
     flip = r1 + r2 > 1.0
     r1, r2 = np.where(flip, 1.0 - r1, r1), np.where(flip, 1.0 - r2, r2)
-    t = triangles(idx)
-    out: F64 = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    out: F64 = np.empty((count, 3))
+    for k in range(3):
+        a, b, c = (coordinate(idx, j, k) for j in range(3))
+        out[:, k] = a + r1 * (b - a) + r2 * (c - a)
     return out, np.asarray(idx, np.int64)
 
 

@@ -437,9 +437,11 @@ def _skew_sign(pts: F64, axis: F64) -> float:
 
 
 def _skewness(x: F64) -> float:
+    """Standardised third moment (cubes as products: pow costs 100x as much)."""
     x = x - x.mean()
-    sd = float(np.sqrt((x**2).mean()))
-    return float((x**3).mean() / sd**3) if sd > 0 else 0.0
+    sq = x * x
+    sd = float(np.sqrt(sq.mean()))
+    return float((sq * x).mean() / sd**3) if sd > 0 else 0.0
 
 
 def _fibonacci_hemisphere(k: int) -> F64:
