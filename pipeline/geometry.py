@@ -322,8 +322,10 @@ def _sample(coordinate: Any, m: int, areas: F64, count: int, rng: np.random.Gene
 
 def _search_right(sorted_values: F64, keys: F64) -> I64:
     """np.searchsorted(sorted_values, keys, side="right"), the keys looked up in ascending
-    order (each answer is the same; sorted keys walk the array in order)."""
-    order = np.argsort(keys, kind="stable")
+    order (each answer is the same; sorted keys walk the array in order). Any order that
+    sorts the keys gives the same answers (equal keys have one), so numpy's default (SIMD)
+    sort serves, several times faster than a stable one."""
+    order = np.argsort(keys)
     out = np.empty(len(keys), np.int64)
     out[order] = np.searchsorted(sorted_values, keys[order], side="right")
     return out
