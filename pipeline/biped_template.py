@@ -19,6 +19,7 @@ from typing import Any
 import networkx as nx
 import numpy as np
 
+from autoragdoll.pipeline import fingers
 from autoragdoll.pipeline.geometry import inside_spans, rigged_faces, row_norms
 from autoragdoll.pipeline.results import F64, BoolA, ChordalAxis, CurveSkeleton, Mesh
 
@@ -64,6 +65,9 @@ THIGH_FIT = (0.1, 0.4)  # the thigh's line is fitted to the axis over these shar
 HIP_ABOVE_CROTCH = 0.5  # hip joints this many thigh radii above the crotch
 HIP_RISE_MAX = 6.0  # a hip joint rises above the axis's leg root by at most this many thigh radii
 
+# Each finger's joints from the hand out (VRM humanBone suffixes; then its tip, "<finger>End").
+DIGITS = {"Thumb": ("Metacarpal", "Proximal", "Distal"),
+          **{f: ("Proximal", "Intermediate", "Distal") for f in ("Index", "Middle", "Ring", "Little")}}
 REQUIRED = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
             "rightUpperLeg", "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm",
             "leftHand", "rightUpperArm", "rightLowerArm", "rightHand")
@@ -76,9 +80,9 @@ STANDARD: dict[str, tuple[str, str | None]] = {
        for bone, (name, parent) in {
            "Shoulder": ("shoulder", None), "UpperArm": ("upper_arm", "Shoulder"),
            "LowerArm": ("forearm", "UpperArm"), "Hand": ("hand", "LowerArm"),
-           "MiddleProximal": ("middle_proximal", "Hand"),
-           "MiddleIntermediate": ("middle_intermediate", "MiddleProximal"),
-           "MiddleDistal": ("middle_distal", "MiddleIntermediate"),
+           **{f"{f}{part}": (f"{f.lower()}_{part.lower()}", f"{f}{up}" if up else "Hand")
+              for f, parts in DIGITS.items()
+              for part, up in zip((*parts, "End"), (None, *parts), strict=True)},
            "HandEnd": ("hand_end", "Hand"), "UpperLeg": ("thigh", None),
            "LowerLeg": ("shin", "UpperLeg"), "Foot": ("foot", "LowerLeg"),
            "Toes": ("toes", "Foot"), "ToesEnd": ("toes_end", "Toes"),
@@ -86,6 +90,7 @@ STANDARD: dict[str, tuple[str, str | None]] = {
 }
 END_BONES = frozenset(b for b in STANDARD if b.endswith("End"))
 FINGER = ("MiddleProximal", "MiddleIntermediate", "MiddleDistal")
+FINGER_BONES = frozenset(f"{f}{part}" for f, parts in DIGITS.items() for part in (*parts, "End"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,7 +192,7 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     order_legs = sorted(range(2), key=lambda i: -float((legs[i].points[-1]) @ left))
     order_arms = sorted(range(2), key=lambda i: -float(arms[i].points[-1] @ left))
     evidence["left_axis"] = left
-    return _assemble(spine, head, [legs[i] for i in order_legs],
+    return _assemble(mesh, spine, head, [legs[i] for i in order_legs],
                      [placed[i] for i in order_legs], [arms[i] for i in order_arms],
                      forward, up, height, ground, verts, evidence,
                      frozenset(int(n) for n in g.nodes if g.degree(n) >= 3))
@@ -735,9 +740,9 @@ def _first_at_height(path: LimbPath, height: float, up: F64) -> int:
     return int(above[0]) if len(above) else len(path.points) - 1
 
 
-def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: list[_Leg],
-              arms: list[LimbPath], forward: F64, up: F64, height: float, ground: float,
-              verts: F64, evidence: dict[str, Any],
+def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
+              placed: list[_Leg], arms: list[LimbPath], forward: F64, up: F64, height: float,
+              ground: float, verts: F64, evidence: dict[str, Any],
               junctions: frozenset[int] = frozenset()) -> Template:
     """Template joints in parent-first order, with the branches each limb claims."""
     pos: dict[str, F64] = {}
@@ -761,6 +766,8 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
         for bone, p in _place_arm(arm, pos["chest"], pos["neck"], half_width, up,
                                   junctions).items():
             pos[side + bone] = p
+        if side + "MiddleProximal" not in pos:  # the silhouette showed no finger apart
+            pos.update(_mesh_fingers(mesh, pos, side, forward))
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     for side, lg in zip(("left", "right"), placed, strict=True):
         pos[side + "UpperLeg"] = lg.thigh
@@ -777,9 +784,7 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
     parents = np.array([-1 if b == "hips" else index[_parent(b, pos)] for b in bones], np.int64)
     chains = {
         "spine": ["hips", "spine", "chest", "neck"], "head": ["neck", "head", "headEnd"],
-        **{f"{s}_arm": ["chest", f"{s}Shoulder", f"{s}UpperArm", f"{s}LowerArm", f"{s}Hand",
-                        *(f"{s}{f}" for f in FINGER if f"{s}{f}" in pos), f"{s}HandEnd"]
-           for s in ("left", "right")},
+        **{f"{s}_arm": _arm_chain(s, pos) for s in ("left", "right")},
         **{f"{s}_leg": ["hips", f"{s}UpperLeg", f"{s}LowerLeg", f"{s}Foot",
                         *((f"{s}Toes", f"{s}ToesEnd") if f"{s}Toes" in pos else
                           (f"{s}FootEnd",))] for s in ("left", "right")},
@@ -798,6 +803,34 @@ def _assemble(spine: LimbPath, head: LimbPath, legs: list[LimbPath], placed: lis
         forward=np.asarray(forward, np.float64), evidence=evidence,
         standard=tuple(STANDARD[b][0] for b in bones), ends=END_BONES,
     )
+
+
+def _mesh_fingers(mesh: Mesh, pos: dict[str, F64], side: str, forward: F64) -> dict[str, F64]:
+    """The joints of the fingers that the mesh parts at ``side``'s hand
+    (:func:`autoragdoll.pipeline.fingers.find`, on every face: a robot's finger segments are
+    shells too small to be rigged by size), replacing the hand's tip; {} when none."""
+    found = fingers.find(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
+                         pos[side + "Hand"], pos[side + "LowerArm"], pos[side + "HandEnd"],
+                         forward, PHALANGES)
+    if not found:
+        return {}
+    del pos[side + "HandEnd"]
+    return {f"{side}{f.kind}{part}": p for f in found
+            for part, p in zip((*DIGITS[f.kind], "End"), f.joints, strict=True)}
+
+
+def _arm_chain(side: str, pos: dict[str, F64]) -> list[str]:
+    """An arm's chain: chest to hand, then each finger from the hand (the hand repeats
+    before each, so that consecutive joints are bones), or the hand's tip."""
+    arm = ["chest", f"{side}Shoulder", f"{side}UpperArm", f"{side}LowerArm", f"{side}Hand"]
+    if f"{side}HandEnd" in pos:
+        return [*arm, *(f"{side}{f}" for f in FINGER if f"{side}{f}" in pos), f"{side}HandEnd"]
+    out = arm[:]
+    for f, parts in DIGITS.items():
+        bones = [f"{side}{f}{part}" for part in (*parts, "End")]
+        if bones[0] in pos:
+            out += ([] if out[-1] == f"{side}Hand" else [f"{side}Hand"]) + bones
+    return out
 
 
 def _parent(bone: str, pos: dict[str, F64]) -> str:

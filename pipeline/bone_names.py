@@ -14,15 +14,24 @@ BoneNames = Literal["standard", "vrm", "mixamo", "unreal"]
 MIXAMO_PREFIX = "mixamorig:"
 
 _SIDES = (("left", "Left", "l"), ("right", "Right", "r"))
+_DIGIT_PARTS = {"Thumb": ("Metacarpal", "Proximal", "Distal", "End"),
+                **{f: ("Proximal", "Intermediate", "Distal", "End")
+                   for f in ("Index", "Middle", "Ring", "Little")}}
+_MIXAMO_DIGIT = {"Thumb": "Thumb", "Index": "Index", "Middle": "Middle", "Ring": "Ring",
+                 "Little": "Pinky"}
+_UNREAL_DIGIT = {"Thumb": "thumb", "Index": "index", "Middle": "middle", "Ring": "ring",
+                 "Little": "pinky"}
 _MIXAMO_LIMBS = {"Shoulder": "Shoulder", "UpperArm": "Arm", "LowerArm": "ForeArm",
-                 "Hand": "Hand", "MiddleProximal": "HandMiddle1",
-                 "MiddleIntermediate": "HandMiddle2", "MiddleDistal": "HandMiddle3",
+                 "Hand": "Hand",
+                 **{f"{f}{part}": f"Hand{_MIXAMO_DIGIT[f]}{k}" for f, parts in _DIGIT_PARTS.items()
+                    for k, part in enumerate(parts, 1)},
                  "HandEnd": "Hand_End", "UpperLeg": "UpLeg",
                  "LowerLeg": "Leg", "Foot": "Foot", "Toes": "ToeBase", "ToesEnd": "Toe_End",
                  "FootEnd": "Foot_End"}
 _UNREAL_LIMBS = {"Shoulder": "clavicle", "UpperArm": "upperarm", "LowerArm": "lowerarm",
-                 "Hand": "hand", "MiddleProximal": "middle_01",
-                 "MiddleIntermediate": "middle_02", "MiddleDistal": "middle_03",
+                 "Hand": "hand",
+                 **{f"{f}{part}": f"{_UNREAL_DIGIT[f]}_{'end' if part == 'End' else f'0{k}'}"
+                    for f, parts in _DIGIT_PARTS.items() for k, part in enumerate(parts, 1)},
                  "HandEnd": "hand_end", "UpperLeg": "thigh",
                  "LowerLeg": "calf", "Foot": "foot", "Toes": "ball", "ToesEnd": "ball_end",
                  "FootEnd": "foot_end"}

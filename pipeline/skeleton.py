@@ -59,7 +59,7 @@ TIE_DIGITS = 9
 LOOP_CLOSE_SHARE = 0.02
 HEAD_BONES = frozenset({"head", "headEnd", "head_end"})  # template head joints (both kinds)
 HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
-                       ("Hand", "HandEnd", *biped_template.FINGER))
+                       ("Hand", "HandEnd", *biped_template.FINGER_BONES))
 SPUR = 1.5  # a side growth reaching less than this many body radii from its junction is none
 PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
 DIGIT_MAX = 1.5  # a finger is at most this many hand lengths long

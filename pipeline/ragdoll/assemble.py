@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from autoragdoll.pipeline import geometry
+from autoragdoll.pipeline.biped_template import FINGER_BONES
 from autoragdoll.pipeline.errors import DegenerateSkeleton
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.ragdoll import fit as fitting
@@ -63,6 +64,7 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> Ragdoll:
     in :mod:`autoragdoll.pipeline.ragdoll.physics`.
     """
     owner = np.where(np.asarray(mesh.rig_mask, bool), np.asarray(skel.vertex_joint, np.int64), -1)
+    owner = _without_fingers(owner, skel)
     if not (owner >= 0).any():
         raise DegenerateSkeleton("no skeleton segment owns a rigged vertex", stage="ragdoll")
     unit = _UnitFrame.of(mesh)
@@ -84,6 +86,24 @@ def run(mesh: Mesh, skel: Skeleton, *, options: PipelineOptions) -> Ragdoll:
         up=up, gravity=physics.GRAVITY, vertical_span=span, friction=friction, loops=loops,
     )
     return replace(doll, diagnostics=_diagnostics(mesh, doll, axes, rounds))
+
+
+def _without_fingers(owner: I64, skel: Skeleton) -> I64:
+    """Vertex owners with each finger joint's vertices given to the hand it grows from:
+    fingers get no bodies (as in game ragdolls; bodies that small destabilise the contacts),
+    and their mass moves with the hand."""
+    finger = {skel.names.index(name) for role, name in skel.humanoid.items()
+              if role.removeprefix("left").removeprefix("right") in FINGER_BONES}
+    if not finger:
+        return owner
+    to = np.arange(len(skel.names))
+    parents = np.asarray(skel.parents, np.int64)
+    for j in sorted(finger):
+        k = j
+        while k in finger and parents[k] >= 0:
+            k = int(parents[k])
+        to[j] = k
+    return np.where(owner >= 0, to[np.maximum(owner, 0)], owner)
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,244 @@
+"""Fingers apart in the mesh: a hand cut into cross-sections across its length.
+
+Seen from the front, a T-posed hand's fingers lie side by side and the silhouette shows one
+paddle; in 3D each finger has a surface of its own. Planes across the arm's line, from the
+forearm to past the fingertips, cut the palm in one wide loop and, past the webs, each
+finger in a narrow loop of its own (a hand made of separate shells, a robot's finger
+segments, cuts the same way). A finger is the run of its loops from its tip back to where it
+joins the rest; its joints sit on the loops' centres, which run along the finger's axis. The
+thumb turns off the others' direction; the others are named from the front (where a T-posed
+or lowered hand's thumb side is).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from autoragdoll.pipeline.results import F64, I64
+
+SLICES = 64  # cuts from the start to the far end of the hand
+START = 0.5  # the cuts start this share of the forearm back from the wrist joint
+REACH = 1.3  # the hand: mesh within this many hand lengths (wrist to the axis's tip) past that
+WELD = 1e-4  # section end points closer than this many hand lengths are one point
+MERGE = 0.06  # loops whose centres are closer than this many hand lengths are one section
+STEP = 0.1  # a finger's loops on consecutive cuts: centres within this many hand lengths...
+ALIKE = 1.7  # ...and sizes within this ratio
+SKIP = 2  # a finger's track may miss this many cuts in a row
+MIN_CUTS = 4  # a finger crosses at least this many cuts...
+MIN_FINGER = 0.2  # ...and runs at least this share of the hand's length
+RUN_SHARE = 0.5  # ...and at least this share of the longest finger's run (not a stray piece)
+NARROW = 0.25  # a finger's loops: RMS radius at most this many hand lengths (not the palm's)
+MIN_FINGERS, MAX_FINGERS = 3, 8  # fingers named; runs considered (stray pieces among them)
+PROXIMAL_BACK = 0.2  # the first joint: this share of the finger's length back from the web
+THUMB_ANGLE = 30.0  # degrees: a finger turned this far off the others' direction is the thumb
+NAMES = ("Index", "Middle", "Ring", "Little")
+
+
+@dataclass(frozen=True, slots=True)
+class Finger:
+    """One finger found in the mesh.
+
+    kind : "Thumb", "Index", "Middle", "Ring" or "Little"
+    joints : (4, 3) float64, first (the thumb's metacarpal, else proximal), second, third
+        joint and the tip
+    """
+
+    kind: str
+    joints: F64
+
+
+@dataclass(frozen=True, slots=True)
+class _Section:
+    """One loop (or merged loops) of one cut: the cut's index, its centre and its points."""
+
+    cut: int
+    centre: F64  # (3,)
+    points: F64  # (p, 3) the loop's segments' midpoints
+
+    @property
+    def size(self) -> float:
+        """RMS distance of the loop's points from its centre."""
+        return max(float(np.sqrt(((self.points - self.centre) ** 2).sum(axis=1).mean())), 1e-300)
+
+
+def find(vertices: F64, faces: I64, hand: F64, forearm: F64, tip: F64, forward: F64,
+         phalanges: tuple[float, float]) -> tuple[Finger, ...]:
+    """The fingers of the hand whose wrist joint is ``hand`` (the arm runs from ``forearm``;
+    ``tip`` is where its axis ends), or () when the mesh does not part at least
+    ``MIN_FINGERS`` of them. ``phalanges``: the second and third joints' shares of a finger's
+    length from its first joint."""
+    length = float(np.linalg.norm(tip - hand))
+    axis = hand - forearm
+    norm = float(np.linalg.norm(axis))
+    if length <= 0.0 or norm <= 0.0 or len(faces) == 0:
+        return ()
+    axis = axis / norm
+    start = hand - START * (hand - forearm)  # from the forearm: the wrist may sit past the palm
+    sections = _sections(vertices, faces, start, axis, length, REACH * length + START * norm)
+    chains = _chains(sections, length)
+    if not MIN_FINGERS <= len(chains) <= MAX_FINGERS:
+        return ()
+    joints = [_joints([sections[k].centre for k in c], phalanges) for c in chains]
+    parting = [float((sections[c[0]].centre - start) @ axis) for c in chains]
+    return _named(joints, parting, forward, axis)
+
+
+def _sections(vertices: F64, faces: I64, start: F64, axis: F64, length: float, radius: float
+              ) -> list[_Section]:
+    """The loops of cuts across ``axis`` from ``start`` to the far end of the mesh within
+    ``radius`` of it (``length``: the hand's, which the tolerances scale with)."""
+    near = np.linalg.norm(vertices - start, axis=1) <= radius
+    near &= (vertices - start) @ axis >= 0.0
+    keep = near[faces].any(axis=1)
+    if not keep.any():
+        return []
+    part = trimesh.Trimesh(vertices, faces[keep], process=False)
+    reach = float(((vertices[near] - start) @ axis).max())
+    heights = np.linspace(0.0, reach, SLICES + 2)[1:-1]
+    lines, to_3d, _ = trimesh.intersections.mesh_multiplane(part, start, axis, heights)
+    out: list[_Section] = []
+    for cut, (seg, m) in enumerate(zip(lines, to_3d, strict=True)):
+        for centre, pts in _loops(np.asarray(seg, np.float64), length):
+            c3, p3 = (np.column_stack([q, np.zeros(len(q))]) @ m[:3, :3].T + m[:3, 3]
+                      for q in (centre[None], pts))
+            if np.linalg.norm(c3[0] - start) <= radius:
+                out.append(_Section(cut, c3[0], p3))
+    return out
+
+
+def _loops(seg: F64, length: float) -> list[tuple[F64, F64]]:
+    """The closed (or open) curves that a cut's segments (s, 2, 2) form, nearby ones
+    (nested shells, two walls of one finger) merged: each one's (2,) length-weighted centre
+    and (p, 2) segment midpoints."""
+    if len(seg) == 0:
+        return []
+    ends = seg.reshape(-1, 2)
+    n = len(ends)
+    pairs = cKDTree(ends).query_pairs(WELD * length, output_type="ndarray")
+    own = np.arange(0, n, 2)
+    rows = np.concatenate([own, pairs[:, 0]])
+    cols = np.concatenate([own + 1, pairs[:, 1]])
+    _, label = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)),
+                                               shape=(n, n)), directed=False)
+    seg_label = label[own]
+    w = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1) + 1e-300
+    mid = seg.mean(axis=1)
+    count = int(seg_label.max()) + 1
+    total = np.bincount(seg_label, w, count)
+    centres = np.stack([np.bincount(seg_label, w * mid[:, k], count) for k in range(2)],
+                       axis=1) / total[:, None]
+    close = cKDTree(centres).query_pairs(MERGE * length, output_type="ndarray")
+    _, group = connected_components(
+        coo_matrix((np.ones(len(close)), (close[:, 0], close[:, 1])), shape=(count, count)),
+        directed=False)
+    gt = np.bincount(group, total)
+    merged = np.stack([np.bincount(group, total * centres[:, k]) for k in range(2)],
+                      axis=1) / gt[:, None]
+    seg_group = group[seg_label]
+    return [(merged[g], mid[seg_group == g]) for g in range(len(merged))]
+
+
+def _chains(sections: list[_Section], length: float) -> list[list[int]]:
+    """Each finger's sections (indices) from where it parts from the rest to its tip.
+
+    Tracks run from the fingertips towards the wrist, cut by cut: each continues into the
+    nearest loop of the next cut whose centre is within ``STEP`` hand lengths and whose size
+    is alike (a palm's wide loop does not continue a finger's narrow one; two fingers do not
+    share a loop), over at most ``SKIP`` cuts that miss it (a gap between a robot finger's
+    segments); sizes compare with the track's median. A finger is a narrow track (``NARROW``)
+    that stops before the first cut (the forearm's), crosses ``MIN_CUTS`` cuts and runs
+    ``MIN_FINGER`` of the hand's length and ``RUN_SHARE`` of the longest such run."""
+    if not sections:
+        return []
+    by_cut: dict[int, list[int]] = {}
+    for i, x in enumerate(sections):
+        by_cut.setdefault(x.cut, []).append(i)
+    size = [x.size for x in sections]
+    tracks: list[list[int]] = []
+    misses: list[int] = []
+    for c in range(max(by_cut), -1, -1):
+        here = by_cut.get(c, [])
+        live = [t for t in range(len(tracks)) if misses[t] <= SKIP]
+        usual = {t: float(np.median([size[k] for k in tracks[t]])) for t in live}
+        wants = sorted(
+            (float(np.linalg.norm(sections[i].centre - sections[tracks[t][-1]].centre)), t, i)
+            for t in live for i in here
+            if max(size[i], usual[t]) <= ALIKE * min(size[i], usual[t]))
+        taken_t: set[int] = set()
+        taken_i: set[int] = set()
+        for gap, t, i in wants:
+            if gap <= STEP * length and t not in taken_t and i not in taken_i:
+                tracks[t].append(i)
+                misses[t] = 0
+                taken_t.add(t)
+                taken_i.add(i)
+        for t in live:
+            if t not in taken_t:
+                misses[t] += 1
+        for i in here:
+            if i not in taken_i:
+                tracks.append([i])
+                misses.append(0)
+    runs = []
+    for track in tracks:
+        chain = track[::-1]
+        cuts = {sections[k].cut for k in chain}
+        run = float(np.linalg.norm(sections[chain[-1]].centre - sections[chain[0]].centre))
+        thin = float(np.median([size[k] for k in chain])) <= NARROW * length
+        if thin and min(cuts) > 0 and len(cuts) >= MIN_CUTS and run >= MIN_FINGER * length:
+            runs.append((run, chain))
+    longest = max((r for r, _ in runs), default=0.0)
+    return [chain for r, chain in runs if r >= RUN_SHARE * longest]
+
+
+def _joints(centres: list[F64], phalanges: tuple[float, float]) -> F64:
+    """(4, 3) a finger's joints on the polyline of its loops' centres: the first one
+    ``PROXIMAL_BACK`` of its length back from the web (the knuckle lies under it), then the
+    phalanges' shares of the way from there to the tip, and the tip."""
+    line = np.array(centres, np.float64)
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    total = float(seg.sum())
+    start = line[0] - PROXIMAL_BACK * total * (line[1] - line[0]) / max(float(seg[0]), 1e-300)
+    line = np.vstack([start, line])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    at = [np.array([np.interp(s * arc[-1], arc, line[:, k]) for k in range(3)])
+          for s in phalanges]
+    return np.array([line[0], *at, line[-1]], np.float64)
+
+
+def _named(joints: list[F64], parting: list[float], forward: F64, axis: F64
+           ) -> tuple[Finger, ...]:
+    """Fingers named: the thumb, when one turns ``THUMB_ANGLE`` or more off the others'
+    mean direction (the nearest the wrist of such), then index to little from the front
+    (where a T-posed or lowered hand's thumb side is). A run whose tip stops well short of
+    the others' (half their median run) is a piece of the palm, not a finger."""
+    heading = [_unit(j[-1] - j[0]) for j in joints]
+    thumb = None
+    for i in sorted(range(len(joints)), key=lambda k: parting[k]):
+        others = [heading[k] for k in range(len(joints)) if k != i]
+        if others and float(heading[i] @ _unit(np.sum(others, axis=0))) <= np.cos(
+                np.deg2rad(THUMB_ANGLE)):
+            thumb = i
+            break
+    rest = [i for i in range(len(joints)) if i != thumb]
+    if len(rest) < 2:
+        return ()
+    reach = np.array([float(joints[i][-1] @ axis) for i in rest])
+    run = np.array([float(np.linalg.norm(joints[i][-1] - joints[i][0])) for i in rest])
+    rest = [i for i, r in zip(rest, reach, strict=True)
+            if r >= float(np.median(reach)) - 0.5 * float(np.median(run))]
+    rest = sorted(sorted(rest, key=lambda i: -float(np.linalg.norm(joints[i][-1] - joints[i][0])))
+                  [:len(NAMES)], key=lambda i: -float(joints[i][0] @ forward))
+    out = [Finger("Thumb", joints[thumb])] if thumb is not None else []
+    out += [Finger(name, joints[i]) for name, i in zip(NAMES, rest, strict=False)]
+    return tuple(out) if len(out) >= MIN_FINGERS else ()
+
+
+def _unit(v: F64) -> F64:
+    return np.asarray(v / max(float(np.linalg.norm(v)), 1e-300), np.float64)
