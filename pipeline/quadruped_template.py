@@ -5,7 +5,7 @@ up by where they join the body: the pair nearer the head are the front legs. The
 between the two pairs' roots (pelvis at the hind pair, chest at the front pair; these, the
 tail's root and the legs' roots are raised to the body's middle, a body radius under the
 back, from the low junctions where the legs meet the axis), the head is
-the highest other leaf (at the front end), the tail the longest one at the hind end; when
+the highest other leaf (at the front end), the tail the thinnest one at the hind end; when
 that tail is much the thicker of the two (a pig's curled tail stands higher than its head),
 the two ends swap. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
@@ -91,7 +91,8 @@ def build(mesh: Mesh, curve: CurveSkeleton,
         hind_pair, front_pair = pairs[1 - front], pairs[front]
         head = _snout(curve, [n for n in heads if side.ahead(n)] or [top], side.body, up)
         tails = [n for n in heads if n != head and not side.ahead(n)]
-        tail = max(tails, key=lambda n: (dist[1 - front][n], -n)) if tails else None
+        tail = min(tails, key=lambda n: (round(_thickness(g, curve, hind_end, n), 12), -n),
+                   default=None)  # the thinnest: a hump or a rump's bulge is thick
         if flip or tail is None or (_thickness(g, curve, hind_end, tail)
                                     < THICKER * _thickness(g, curve, front_end, head)):
             break  # else the "tail" is much the thicker: it is the head and neck
