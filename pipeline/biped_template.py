@@ -53,6 +53,7 @@ LEG_REACH = 2.5  # vertices within this many leg radii (horizontally) belong to 
 TOES_MIN = 1.5  # a foot longer than this many leg radii ahead of the ankle has toes
 BALL_SHARE = 0.65  # the toe joint (ball) this far from the ankle to the toe tip
 TOE_LEVEL = 0.35  # toe joints at this share of the ankle's height above the ground
+PALM_FINGERS = 1.0  # the wrist at least this many (longest) finger lengths behind the knuckles
 PHALANGES = (0.45, 0.75)  # intermediate and distal joints, shares of a finger from its root
 PALM = 0.45  # the knuckles this share of the way from the wrist to the longest finger's tip
 MIN_ARM = 0.12  # an arm reaches at least this share of the height from the chest
@@ -815,8 +816,26 @@ def _mesh_fingers(mesh: Mesh, pos: dict[str, F64], side: str, forward: F64) -> d
     if not found:
         return {}
     del pos[side + "HandEnd"]
+    pos[side + "Hand"] = _wrist_behind_palm(pos[side + "Hand"], pos[side + "LowerArm"], found)
     return {f"{side}{f.kind}{part}": p for f in found
             for part, p in zip((*DIGITS[f.kind], "End"), f.joints, strict=True)}
+
+
+def _wrist_behind_palm(wrist: F64, elbow: F64, found: tuple[fingers.Finger, ...]) -> F64:
+    """The wrist moved back along the forearm, where it lies nearer the knuckles (the
+    fingers' first joints) than ``PALM_FINGERS`` times the longest finger: a palm is longer than a
+    finger (wrist to knuckles about 1.4 middle fingers), and a wrist placed by the arm's
+    narrowing can sit at the knuckles. Never behind the forearm's middle."""
+    digits = [f for f in found if f.kind != "Thumb"] or list(found)
+    knuckles = np.mean([f.joints[0] for f in digits], axis=0)
+    longest = max(float(np.linalg.norm(f.joints[-1] - f.joints[0])) for f in digits)
+    fore = wrist - elbow
+    span = float(np.linalg.norm(fore))
+    if span <= 0.0:
+        return wrist
+    d = fore / span
+    short = PALM_FINGERS * longest - float((knuckles - wrist) @ d)
+    return wrist - min(max(short, 0.0), 0.5 * span) * d
 
 
 def _arm_chain(side: str, pos: dict[str, F64]) -> list[str]:

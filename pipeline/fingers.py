@@ -18,11 +18,11 @@ import numpy as np
 import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
-from autoragdoll.pipeline.results import F64, I64
+from autoragdoll.pipeline.results import F64, I64, BoolA
 
 SLICES = 64  # cuts from the start to the far end of the hand
+PROBE_SHARE, PROBE_EVERY = 0.4, 3  # first, every third of the far 40% cuts: any fingers at all?
 START = 0.5  # the cuts start this share of the forearm back from the wrist joint
 REACH = 1.3  # the hand: mesh within this many hand lengths (wrist to the axis's tip) past that
 WELD = 1e-4  # section end points closer than this many hand lengths are one point
@@ -81,6 +81,8 @@ def find(vertices: F64, faces: I64, hand: F64, forearm: F64, tip: F64, forward: 
     axis = axis / norm
     start = hand - START * (hand - forearm)  # from the forearm: the wrist may sit past the palm
     sections = _sections(vertices, faces, start, axis, length, REACH * length + START * norm)
+    if not sections:
+        return ()
     chains = _chains(sections, length)
     if not MIN_FINGERS <= len(chains) <= MAX_FINGERS:
         return ()
@@ -93,55 +95,92 @@ def _sections(vertices: F64, faces: I64, start: F64, axis: F64, length: float, r
               ) -> list[_Section]:
     """The loops of cuts across ``axis`` from ``start`` to the far end of the mesh within
     ``radius`` of it (``length``: the hand's, which the tolerances scale with)."""
-    near = np.linalg.norm(vertices - start, axis=1) <= radius
-    near &= (vertices - start) @ axis >= 0.0
-    keep = near[faces].any(axis=1)
-    if not keep.any():
+    rel = vertices - start
+    along = rel @ axis
+    near = (np.einsum("ij,ij->i", rel, rel) <= radius * radius) & (along >= 0.0)
+    if not near.any():
         return []
-    part = trimesh.Trimesh(vertices, faces[keep], process=False)
-    reach = float(((vertices[near] - start) @ axis).max())
+    reach = float(along[near].max())
     heights = np.linspace(0.0, reach, SLICES + 2)[1:-1]
+    probe = heights[-int(PROBE_SHARE * len(heights))::PROBE_EVERY]
+    cut, _, _, _ = _loops(_part(vertices, faces, near & (along >= probe[0])), start, axis,
+                          probe, length)
+    if len(cut) == 0 or np.bincount(cut).max() < MIN_FINGERS:
+        return []  # the hand's far part never cuts into three loops: no fingers apart
+    cut, centre, seg_cut_loop, mid = _loops(_part(vertices, faces, near), start, axis, heights,
+                                            length)
+    inside = np.linalg.norm(centre - start, axis=1) <= radius
+    order = np.argsort(seg_cut_loop, kind="stable")
+    bounds = np.searchsorted(seg_cut_loop[order], np.arange(len(cut) + 1))
+    return [_Section(int(cut[g]), centre[g], mid[order[bounds[g]:bounds[g + 1]]])
+            for g in np.flatnonzero(inside)]
+
+
+def _part(vertices: F64, faces: I64, near: BoolA) -> trimesh.Trimesh:
+    """The faces touching a ``near`` vertex, as a mesh of their own vertices."""
+    used, local = np.unique(faces[near[faces].any(axis=1)], return_inverse=True)
+    return trimesh.Trimesh(vertices[used], local.reshape(-1, 3), process=False)
+
+
+def _loops(part: trimesh.Trimesh, start: F64, axis: F64, heights: F64, length: float
+           ) -> tuple[I64, F64, I64, F64]:
+    """The loops of every cut: the closed (or open) curves its segments form, welded at
+    shared end points, nearby ones (nested shells, two walls of one finger) merged. Returns
+    each loop's cut (g,), length-weighted centre (g, 3), each segment's loop (s,) and
+    midpoint (s, 3)."""
     lines, to_3d, _ = trimesh.intersections.mesh_multiplane(part, start, axis, heights)
-    out: list[_Section] = []
-    for cut, (seg, m) in enumerate(zip(lines, to_3d, strict=True)):
-        for centre, pts in _loops(np.asarray(seg, np.float64), length):
-            c3, p3 = (np.column_stack([q, np.zeros(len(q))]) @ m[:3, :3].T + m[:3, 3]
-                      for q in (centre[None], pts))
-            if np.linalg.norm(c3[0] - start) <= radius:
-                out.append(_Section(cut, c3[0], p3))
-    return out
-
-
-def _loops(seg: F64, length: float) -> list[tuple[F64, F64]]:
-    """The closed (or open) curves that a cut's segments (s, 2, 2) form, nearby ones
-    (nested shells, two walls of one finger) merged: each one's (2,) length-weighted centre
-    and (p, 2) segment midpoints."""
-    if len(seg) == 0:
-        return []
-    ends = seg.reshape(-1, 2)
-    n = len(ends)
-    pairs = cKDTree(ends).query_pairs(WELD * length, output_type="ndarray")
-    own = np.arange(0, n, 2)
-    rows = np.concatenate([own, pairs[:, 0]])
-    cols = np.concatenate([own + 1, pairs[:, 1]])
-    _, label = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)),
-                                               shape=(n, n)), directed=False)
-    seg_label = label[own]
-    w = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1) + 1e-300
-    mid = seg.mean(axis=1)
+    counts = np.array([len(x) for x in lines], np.int64)
+    if counts.sum() == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3))
+    seg_cut = np.repeat(np.arange(len(lines)), counts)
+    flat = np.concatenate([np.asarray(x, np.float64).reshape(-1, 2) for x in lines if len(x)])
+    m = np.asarray(to_3d, np.float64)[np.repeat(seg_cut, 2)]
+    ends = np.einsum("nij,nj->ni", m[:, :3, :2], flat) + m[:, :3, 3]
+    cell = np.round(ends / (WELD * length)).astype(np.int64)
+    cell -= cell.min(axis=0)
+    span = cell.max(axis=0) + 1
+    key = ((np.repeat(seg_cut, 2) * span[0] + cell[:, 0]) * span[1] + cell[:, 1]) * span[2] \
+        + cell[:, 2]
+    _, point = np.unique(key, return_inverse=True)
+    point = point.reshape(-1, 2)  # each segment's two end points' ids
+    seg_label = _components(point, int(point.max()) + 1)[point[:, 0]]
+    ends = ends.reshape(-1, 2, 3)
+    w = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) + 1e-300
+    mid = ends.mean(axis=1)
     count = int(seg_label.max()) + 1
     total = np.bincount(seg_label, w, count)
-    centres = np.stack([np.bincount(seg_label, w * mid[:, k], count) for k in range(2)],
+    centres = np.stack([np.bincount(seg_label, w * mid[:, k], count) for k in range(3)],
                        axis=1) / total[:, None]
-    close = cKDTree(centres).query_pairs(MERGE * length, output_type="ndarray")
-    _, group = connected_components(
-        coo_matrix((np.ones(len(close)), (close[:, 0], close[:, 1])), shape=(count, count)),
-        directed=False)
+    loop_cut = np.zeros(count, np.int64)
+    loop_cut[seg_label] = seg_cut
+    pairs = _close_pairs(centres, loop_cut, MERGE * length)
+    group = _components(pairs, count)
     gt = np.bincount(group, total)
-    merged = np.stack([np.bincount(group, total * centres[:, k]) for k in range(2)],
+    merged = np.stack([np.bincount(group, total * centres[:, k]) for k in range(3)],
                       axis=1) / gt[:, None]
-    seg_group = group[seg_label]
-    return [(merged[g], mid[seg_group == g]) for g in range(len(merged))]
+    g_cut = np.zeros(len(merged), np.int64)
+    g_cut[group] = loop_cut
+    return g_cut, merged, group[seg_label], mid
+
+
+def _components(pairs: I64, n: int) -> I64:
+    """(n,) connected-component label of each of ``n`` nodes linked by ``pairs`` (p, 2)."""
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return np.asarray(connected_components(graph, directed=False)[1], np.int64)
+
+
+def _close_pairs(centres: F64, cut: I64, tol: float) -> I64:
+    """(p, 2) pairs of loops of the same cut whose centres are within ``tol``."""
+    order = np.argsort(cut, kind="stable")
+    bounds = np.searchsorted(cut[order], np.arange(int(cut.max()) + 2))
+    out = [np.zeros((0, 2), np.int64)]
+    for c in range(len(bounds) - 1):
+        idx = order[bounds[c]:bounds[c + 1]]
+        if len(idx) > 1:
+            d = np.linalg.norm(centres[idx, None] - centres[None, idx], axis=2)
+            i, j = np.nonzero(np.triu(d <= tol, 1))
+            out.append(np.stack([idx[i], idx[j]], axis=1))
+    return np.concatenate(out)
 
 
 def _chains(sections: list[_Section], length: float) -> list[list[int]]:

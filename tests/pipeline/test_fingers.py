@@ -9,6 +9,8 @@ import numpy as np
 import trimesh
 
 from autoragdoll.pipeline import samples
+from autoragdoll.pipeline.biped_template import _wrist_behind_palm
+from autoragdoll.pipeline.fingers import Finger
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import PipelineResult
@@ -81,6 +83,26 @@ def test_fingers_side_by_side_in_the_silhouette_get_chains_on_their_own_axes() -
         thumb = [_at(res, f"{side}Thumb{p}") for p in ("Metacarpal", "Proximal", "Distal")]
         assert all(t[2] > 0.04 for t in thumb[1:]), thumb  # along the thumb, turned to +Z
     assert res.skeleton.diagnostics["joints_inside"] == 1.0
+
+
+def test_a_wrist_at_the_knuckles_moves_back_a_finger_length() -> None:
+    """A wrist placed by the arm's narrowing at the knuckles (a robot's wrist ring) moves
+    back along the forearm until it is the longest finger's length behind them; one far
+    enough back stays; and it never moves behind the forearm's middle."""
+    def finger(kind: str, z: float, length: float) -> Finger:
+        x = np.array([0.80, 0.80 + 0.45 * length, 0.80 + 0.75 * length, 0.80 + length])
+        return Finger(kind, np.stack([x, np.full(4, 1.4), np.full(4, z)], axis=1))
+
+    hand = (finger("Index", 0.02, 0.08), finger("Middle", 0.0, 0.09),
+            finger("Ring", -0.02, 0.08))
+    elbow = np.array([0.5, 1.4, 0.0])
+    moved = _wrist_behind_palm(np.array([0.79, 1.4, 0.0]), elbow, hand)
+    np.testing.assert_allclose(moved, [0.71, 1.4, 0.0], atol=1e-12)
+    kept = np.array([0.70, 1.4, 0.0])
+    np.testing.assert_allclose(_wrist_behind_palm(kept, elbow, hand), kept)
+    near_elbow = np.array([0.7, 1.4, 0.0])
+    short = _wrist_behind_palm(np.array([0.79, 1.4, 0.0]), near_elbow, hand)
+    np.testing.assert_allclose(short, [0.745, 1.4, 0.0], atol=1e-12)  # half of 0.09 back
 
 
 def test_fingers_get_no_bodies_and_standard_names() -> None:
