@@ -103,12 +103,14 @@ def _sections(vertices: F64, faces: I64, start: F64, axis: F64, length: float, r
     reach = float(along[near].max())
     heights = np.linspace(0.0, reach, SLICES + 2)[1:-1]
     probe = heights[-int(PROBE_SHARE * len(heights))::PROBE_EVERY]
-    cut, _, _, _ = _loops(_part(vertices, faces, near & (along >= probe[0])), start, axis,
-                          probe, length)
-    if len(cut) == 0 or np.bincount(cut).max() < MIN_FINGERS:
+    if len(probe) == 0:
+        return []
+    far = _part(vertices, faces, near & (along >= probe[0]))
+    cut = _loops(far, start, axis, probe, length)[0] if far is not None else np.zeros(0, int)
+    hand = _part(vertices, faces, near)
+    if hand is None or len(cut) == 0 or np.bincount(cut).max() < MIN_FINGERS:
         return []  # the hand's far part never cuts into three loops: no fingers apart
-    cut, centre, seg_cut_loop, mid = _loops(_part(vertices, faces, near), start, axis, heights,
-                                            length)
+    cut, centre, seg_cut_loop, mid = _loops(hand, start, axis, heights, length)
     inside = np.linalg.norm(centre - start, axis=1) <= radius
     order = np.argsort(seg_cut_loop, kind="stable")
     bounds = np.searchsorted(seg_cut_loop[order], np.arange(len(cut) + 1))
@@ -116,9 +118,12 @@ def _sections(vertices: F64, faces: I64, start: F64, axis: F64, length: float, r
             for g in np.flatnonzero(inside)]
 
 
-def _part(vertices: F64, faces: I64, near: BoolA) -> trimesh.Trimesh:
-    """The faces touching a ``near`` vertex, as a mesh of their own vertices."""
-    used, local = np.unique(faces[near[faces].any(axis=1)], return_inverse=True)
+def _part(vertices: F64, faces: I64, near: BoolA) -> trimesh.Trimesh | None:
+    """The faces touching a ``near`` vertex, as a mesh of their own vertices (None: none)."""
+    touch = faces[near[faces].any(axis=1)]
+    if len(touch) == 0:
+        return None
+    used, local = np.unique(touch, return_inverse=True)
     return trimesh.Trimesh(vertices[used], local.reshape(-1, 3), process=False)
 
 

@@ -10,7 +10,7 @@ import trimesh
 
 from autoragdoll.pipeline import samples
 from autoragdoll.pipeline.biped_template import _wrist_behind_palm
-from autoragdoll.pipeline.fingers import Finger
+from autoragdoll.pipeline.fingers import Finger, find
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import PipelineResult
@@ -122,3 +122,16 @@ def test_a_mitten_hand_gets_no_fingers() -> None:
                        PipelineOptions(physics_preview=False))
     assert not any(b.endswith(("Proximal", "Intermediate", "Distal"))
                    for b in res.skeleton.humanoid)
+
+
+def test_hands_that_are_no_hands_give_no_fingers() -> None:
+    """A flat triangle, a tangle of random faces and a hand with no faces near it: ()."""
+    forward, phalanges = np.array([0.0, 0.0, 1.0]), (0.45, 0.75)
+    wrist, elbow, tip = np.zeros(3), np.array([-1.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    cases = [(np.zeros((3, 3)), np.array([[0, 1, 2]])),
+             (rng.normal(size=(50, 3)), rng.integers(0, 50, (80, 3))),
+             (rng.normal(size=(50, 3)) + 10.0, rng.integers(0, 50, (80, 3))),
+             (rng.normal(size=(50, 3)), np.zeros((0, 3), np.int64))]
+    for vertices, faces in cases:
+        assert find(vertices, faces, wrist, elbow, tip, forward, phalanges) == ()
