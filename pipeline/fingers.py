@@ -37,6 +37,7 @@ NARROW = 0.25  # a finger's loops: RMS radius at most this many hand lengths (no
 MIN_FINGERS, MAX_FINGERS = 3, 8  # fingers named; runs considered (stray pieces among them)
 PROXIMAL_BACK = 0.2  # the first joint: this share of the finger's length back from the web
 THUMB_ANGLE = 30.0  # degrees: a finger turned this far off the others' direction is the thumb
+OUTWARD = 60.0  # degrees: a finger points out of the hand within this of the arm's line
 NAMES = ("Index", "Middle", "Ring", "Little")
 
 
@@ -148,8 +149,15 @@ def _loops(part: trimesh.Trimesh, start: F64, axis: F64, heights: F64, length: f
         + cell[:, 2]
     _, point = np.unique(key, return_inverse=True)
     point = point.reshape(-1, 2)  # each segment's two end points' ids
-    seg_label = _components(point, int(point.max()) + 1)[point[:, 0]]
-    ends = ends.reshape(-1, 2, 3)
+    n_points = int(point.max()) + 1
+    seg_label = _components(point, n_points)[point[:, 0]]
+    closed = _closed(point, seg_label, n_points)
+    if not closed.any():
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3))
+    keep = closed[seg_label]  # a loop with a loose end is a sheet (hair, cloth) or debris
+    point, seg_cut = point[keep], seg_cut[keep]
+    _, seg_label = np.unique(seg_label[keep], return_inverse=True)
+    ends = ends.reshape(-1, 2, 3)[keep]
     w = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1) + 1e-300
     mid = ends.mean(axis=1)
     count = int(seg_label.max()) + 1
@@ -166,6 +174,16 @@ def _loops(part: trimesh.Trimesh, start: F64, axis: F64, heights: F64, length: f
     g_cut = np.zeros(len(merged), np.int64)
     g_cut[group] = loop_cut
     return g_cut, merged, group[seg_label], mid
+
+
+def _closed(point: I64, seg_label: I64, n_points: int) -> BoolA:
+    """(loops,) whether each loop closes: no end point of its segments is a loose end (one
+    segment's only; a cut through a vertex may join more than two), and it has three
+    segments or more."""
+    degree = np.bincount(point.ravel(), minlength=n_points)
+    loops = int(seg_label.max()) + 1
+    loose = np.bincount(seg_label, (degree[point] == 1).any(axis=1), loops) > 0
+    return ~loose & (np.bincount(seg_label, minlength=loops) >= 3)
 
 
 def _components(pairs: I64, n: int) -> I64:
@@ -258,10 +276,16 @@ def _joints(centres: list[F64], phalanges: tuple[float, float]) -> F64:
 
 def _named(joints: list[F64], parting: list[float], forward: F64, axis: F64
            ) -> tuple[Finger, ...]:
-    """Fingers named: the thumb, when one turns ``THUMB_ANGLE`` or more off the others'
+    """Fingers named, of the runs pointing out of the hand (within ``OUTWARD`` of the arm's
+    line): the thumb, when one turns ``THUMB_ANGLE`` or more off the others'
     mean direction (the nearest the wrist of such), then index to little from the front
     (where a T-posed or lowered hand's thumb side is). A run whose tip stops well short of
     the others' (half their median run) is a piece of the palm, not a finger."""
+    keep = [i for i, j in enumerate(joints)
+            if float(_unit(j[-1] - j[0]) @ axis) >= np.cos(np.deg2rad(OUTWARD))]
+    joints, parting = [joints[i] for i in keep], [parting[i] for i in keep]
+    if len(joints) < MIN_FINGERS:
+        return ()
     heading = [_unit(j[-1] - j[0]) for j in joints]
     thumb = None
     for i in sorted(range(len(joints)), key=lambda k: parting[k]):
