@@ -33,6 +33,8 @@ SKIP = 2  # a finger's track may miss this many cuts in a row
 MIN_CUTS = 4  # a finger crosses at least this many cuts...
 MIN_FINGER = 0.2  # ...and runs at least this share of the hand's length
 RUN_SHARE = 0.5  # ...and at least this share of the longest finger's run (not a stray piece)
+THUMB_RUN_SHARE = 0.4  # (a thumb: this share)
+TIP_PAST = 0.3  # a finger's tip reaches past the others' first joints by this share of a finger
 NARROW = 0.25  # a finger's loops: RMS radius at most this many hand lengths (not the palm's)
 MIN_FINGERS, MAX_FINGERS = 3, 8  # fingers named; runs considered (stray pieces among them)
 PROXIMAL_BACK = 0.2  # the first joint: this share of the finger's length back from the web
@@ -256,7 +258,7 @@ def _chains(sections: list[_Section], length: float) -> list[list[int]]:
         if thin and min(cuts) > 0 and len(cuts) >= MIN_CUTS and run >= MIN_FINGER * length:
             runs.append((run, chain))
     longest = max((r for r, _ in runs), default=0.0)
-    return [chain for r, chain in runs if r >= RUN_SHARE * longest]
+    return [chain for r, chain in runs if r >= THUMB_RUN_SHARE * longest]
 
 
 def _joints(centres: list[F64], phalanges: tuple[float, float]) -> F64:
@@ -279,8 +281,9 @@ def _named(joints: list[F64], parting: list[float], forward: F64, axis: F64
     """Fingers named, of the runs pointing out of the hand (within ``OUTWARD`` of the arm's
     line): the thumb, when one turns ``THUMB_ANGLE`` or more off the others'
     mean direction (the nearest the wrist of such), then index to little from the front
-    (where a T-posed or lowered hand's thumb side is). A run whose tip stops well short of
-    the others' (half their median run) is a piece of the palm, not a finger."""
+    (where a T-posed or lowered hand's thumb side is); a finger runs ``RUN_SHARE`` of the
+    longest (a thumb ``THUMB_RUN_SHARE``), and a run whose tip does not reach ``TIP_PAST`` of
+    a finger past the others' first joints is a piece of the palm, not a finger."""
     keep = [i for i, j in enumerate(joints)
             if float(_unit(j[-1] - j[0]) @ axis) >= np.cos(np.deg2rad(OUTWARD))]
     joints, parting = [joints[i] for i in keep], [parting[i] for i in keep]
@@ -294,13 +297,13 @@ def _named(joints: list[F64], parting: list[float], forward: F64, axis: F64
                 np.deg2rad(THUMB_ANGLE)):
             thumb = i
             break
-    rest = [i for i in range(len(joints)) if i != thumb]
+    run = [float(np.linalg.norm(j[-1] - j[0])) for j in joints]
+    rest = [i for i in range(len(joints)) if i != thumb and run[i] >= RUN_SHARE * max(run)]
     if len(rest) < 2:
         return ()
-    reach = np.array([float(joints[i][-1] @ axis) for i in rest])
-    run = np.array([float(np.linalg.norm(joints[i][-1] - joints[i][0])) for i in rest])
-    rest = [i for i, r in zip(rest, reach, strict=True)
-            if r >= float(np.median(reach)) - 0.5 * float(np.median(run))]
+    first = float(np.median([joints[i][0] @ axis for i in rest]))
+    past = TIP_PAST * float(np.median([run[i] for i in rest]))
+    rest = [i for i in rest if float(joints[i][-1] @ axis) >= first + past]
     rest = sorted(sorted(rest, key=lambda i: -float(np.linalg.norm(joints[i][-1] - joints[i][0])))
                   [:len(NAMES)], key=lambda i: -float(joints[i][0] @ forward))
     out = [Finger("Thumb", joints[thumb])] if thumb is not None else []
