@@ -271,6 +271,7 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
                            f"{leg}_foot": f"{leg}_lower", f"{leg}_toe": f"{leg}_foot"})
             chains[leg] = [base, f"{leg}_upper", f"{leg}_lower", f"{leg}_foot", f"{leg}_toe"]
             paths.append((leg, lp))
+    _centre_body(pos, left)
     bones = list(pos)
     index = {b: i for i, b in enumerate(bones)}
     branch_chain: dict[int, str] = {}
@@ -289,6 +290,22 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
                   "left_axis": left},
         standard=tuple(bones), ends=ENDS, kind="quadruped",
     )
+
+
+def _centre_body(pos: dict[str, F64], left: F64) -> None:
+    """Move the pelvis, spine and chest sideways onto the mid-plane between the legs: the
+    pelvis midway between the hind legs' upper joints, the chest between the front legs',
+    the spine between both pairs (the axis's body path may run along one side's legs)."""
+    mids = {}
+    for where, joint in (("hind", "pelvis"), ("front", "chest")):
+        uppers = [pos[f"{where}_{side}_upper"] for side in ("left", "right")
+                  if f"{where}_{side}_upper" in pos]
+        if len(uppers) == 2:
+            mids[joint] = 0.5 * float((uppers[0] + uppers[1]) @ left)
+    if len(mids) == 2:
+        mids["spine"] = 0.5 * (mids["pelvis"] + mids["chest"])
+    for joint, lateral in mids.items():
+        pos[joint] = pos[joint] + (lateral - float(pos[joint] @ left)) * left
 
 
 @dataclass(frozen=True, slots=True)

@@ -107,3 +107,20 @@ def test_a_thin_tail_standing_above_the_head_does_not_turn_the_animal_round() ->
     pos = {role: skel.positions[skel.names.index(name)] for role, name in skel.quadruped.items()}
     assert pos["head"][0] > 0.6 and pos["front_left_foot"][0] > pos["hind_left_foot"][0]
     assert pos["front_left_foot"][2] < 0 < pos["front_right_foot"][2]  # left is up x forward
+
+
+def test_the_body_joints_sit_midway_between_the_legs() -> None:
+    """The lifted body path runs along one flank (z = 0.12, over the right legs): the pelvis,
+    spine and chest still sit on the mid-plane between the left and right legs (z = 0)."""
+    side = 0.12
+    junction: Point = (0.4, 0.7, side)
+    hip: Point = (-0.55, 0.75, side)
+    legs = [[junction, (0.4, 0.7, z), (0.4, 0.06, z)] for z in (0.2, -0.2)]
+    legs += [[hip, (-0.55, 0.7, z), (-0.55, 0.06, z)] for z in (0.2, -0.2)]
+    curve = _curve([[junction, hip], *legs, [junction, (0.8, 1.2, 0.0), (1.05, 1.45, 0.0)]])
+    tpl = quadruped_template.build(_body(), curve)
+    assert tpl is not None
+    pos = dict(zip(tpl.bones, tpl.positions, strict=True))
+    for joint in ("pelvis", "spine", "chest"):
+        assert abs(pos[joint][2]) < 0.02, (joint, pos[joint])
+    assert pos["front_left_upper"][2] < -0.15 and pos["front_right_upper"][2] > 0.15
