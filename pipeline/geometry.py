@@ -545,8 +545,9 @@ class EmbreeRays:
             scaled = verts - self._origin
             scaled *= self._scale
             scene = rtcore_scene.EmbreeScene()
-            # float64 coordinates: the scene stores each as float32, as astype rounds it
-            TriangleMesh(scene=scene, vertices=scaled, indices=faces.astype(np.int32))
+            # float64 coordinates: the scene stores each as float32, as astype rounds it; the
+            # indices as they are (each is copied to an unsigned int one by one either way)
+            TriangleMesh(scene=scene, vertices=scaled, indices=faces)
             self._scene = scene
         return self._scene
 

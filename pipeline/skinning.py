@@ -545,7 +545,8 @@ def _prune(dense: F64, max_influences: int) -> tuple[I64, F64]:
     """Top ``max_influences`` columns per row, tiny ones dropped, renormalised; padded to SLOTS."""
     n, j = dense.shape
     k = min(max_influences, j, SLOTS)
-    clean = np.where(np.isfinite(dense), np.clip(dense, 0.0, None), 0.0)
+    clean = np.maximum(dense, 0.0)  # NaN stays NaN, +inf stays +inf: both become 0
+    clean[~np.isfinite(clean)] = 0.0
     top, w = _largest(clean, k)
     w = np.where(w >= MIN_WEIGHT * w[:, :1], w, 0.0)
     total = row_sums(w)[:, None]
