@@ -249,7 +249,14 @@ def _heat_sources(
 
 def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
     """Cotangent stiffness matrix (n, n) with cotangents clamped to [0, COT_MAX], and vertex
-    areas (n,).
+    areas (n,)."""
+    off, degree, area = _cotangent_parts(verts, faces)
+    return (sp.diags(degree) - off).tocsr(), area
+
+
+def _cotangent_parts(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64, F64]:
+    """The stiffness matrix's off-diagonal weights (n, n, positive), its diagonal (n,: their
+    row sums) and the vertex areas (n,).
 
     One coordinate plane at a time (no (m, 3, 3) corners), with the sums ``cross_rows``,
     ``np.linalg.norm`` and ``np.einsum`` make.
@@ -269,11 +276,11 @@ def cotangent_stiffness(verts: F64, faces: I64) -> tuple[sp.csr_matrix, F64]:
     off = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
                         shape=(n, n))
     del i, j, w
-    stiffness = sp.diags(np.asarray(off.sum(axis=1)).ravel()) - off
+    degree = np.asarray(off.sum(axis=1), np.float64).ravel()
     double_area *= 0.5
     double_area /= 3.0  # (0.5 * |e1 x e2|) / 3, a third of the face area
     area = np.bincount(faces.ravel(), weights=np.repeat(double_area, 3), minlength=n)
-    return stiffness.tocsr(), np.asarray(area, np.float64)
+    return off, degree, np.asarray(area, np.float64)
 
 
 def _double_areas(corner: list[list[F64]]) -> F64:
@@ -321,13 +328,15 @@ def _heat_weights(mesh: Mesh, rig: BoolA, a: F64, b: F64, bone_driver: I64, n_dr
     report(0.45)
     component = np.asarray(mesh.component, dtype=np.int64)[kept]
     visible = _blind_components_see_all(visible, component)
-    stiffness, area = cotangent_stiffness(verts, faces)
-    visible[stiffness.diagonal() <= 0.0] = True  # no neighbour to take weights from
+    off, degree, area = _cotangent_parts(verts, faces)
+    visible[degree <= 0.0] = True  # no neighbour to take weights from
     heat, target = _heat_sources(dist, ids, visible, bone_driver, n_drivers, dmin)
     del ids, dist, along, visible
     area = np.maximum(area, AREA_FLOOR_REL * max(float(area.mean()), TINY))
-    system = (stiffness + sp.diags(area * heat)).tocsr()
-    del stiffness
+    # stiffness plus heat, in one sum: off has no diagonal (a face with a repeated corner
+    # has no area, so no weight), so each entry is the value (L + A H) had summed in two
+    system = (sp.diags(degree + area * heat) - off).tocsr()
+    del off
     target *= (area * heat)[:, None]  # the right-hand side, in place
     rhs = target
     report(0.55)
