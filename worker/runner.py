@@ -235,15 +235,20 @@ class ClaimMonitor:
     def __init__(self, job_id: str, token: str, store: JobStore, settings: Settings) -> None:
         self.job_id, self.token, self.store, self.settings = job_id, token, store, settings
         self.stage: str | None = None
+        self.moved = False  # a fraction of the current stage was recorded
         self.failing = False
         self.last_write = 0.0
         self.last_lease = time.monotonic()
 
     def progress(self, p: Progress) -> None:
-        """Record a stage change at once, fractional progress at most every 0.2 s."""
+        """Record a stage change and the stage's first fraction at once (a fast stage still
+        shows that it moves), later fractions at most every 0.2 s."""
         now = time.monotonic()
-        if p.stage == self.stage and now - self.last_write < PROGRESS_WRITE_INTERVAL_S:
+        first_fraction = bool(p.fraction) and not self.moved
+        if (p.stage == self.stage and not first_fraction
+                and now - self.last_write < PROGRESS_WRITE_INTERVAL_S):
             return
+        self.moved = p.stage == self.stage and bool(p.fraction)
         self.stage = p.stage
         self._write({"stage": p.stage, "stage_index": p.index, "stage_total": p.total,
                      "stage_fraction": p.fraction})

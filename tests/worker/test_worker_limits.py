@@ -144,6 +144,23 @@ def test_fractional_progress_and_lease_reach_the_record(
     assert store.get(job.id).stage_fraction == 0.5  # type: ignore[union-attr]
 
 
+def test_a_stages_first_fraction_is_recorded_at_once(
+        running_job: tuple[SqliteJobStore, JobRecord, Settings]) -> None:
+    """A stage whose fractions all come within the write interval still shows that it
+    moves: its first fraction is written at once, the next ones wait for the interval."""
+    store, job, settings = running_job
+    monitor = ClaimMonitor(job.id, "t1", store, settings)
+    monitor.progress(Progress("skinning", 8, 11, 0.0))
+    monitor.progress(Progress("skinning", 8, 11, 0.15))  # at once, though just written
+    assert store.get(job.id).stage_fraction == 0.15  # type: ignore[union-attr]
+    monitor.progress(Progress("skinning", 8, 11, 0.45))  # within the interval: skipped
+    assert store.get(job.id).stage_fraction == 0.15  # type: ignore[union-attr]
+    monitor.progress(Progress("ragdoll", 9, 11, 0.0))
+    monitor.progress(Progress("ragdoll", 9, 11, 0.5))  # a new stage's first fraction
+    rec = store.get(job.id)
+    assert rec is not None and rec.stage == "ragdoll" and rec.stage_fraction == 0.5
+
+
 def test_the_monitor_stops_a_canceled_or_superseded_run(
         running_job: tuple[SqliteJobStore, JobRecord, Settings]) -> None:
     from autoragdoll.pipeline.errors import Canceled
