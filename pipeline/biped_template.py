@@ -39,7 +39,13 @@ ELBOW_SHARE = 0.56  # upper arm / (upper arm + forearm), 0.186 / 0.332 H
 WRIST_SHARE = 0.755  # (upper arm + forearm) / whole arm with hand, 0.332 / 0.44 H
 WRIST_WINDOW = (0.62, 0.88)  # where a narrowing may mark the wrist, by share of the arm
 WRIST_NARROW = 0.85  # the narrowing is this thin against the window's median radius
-SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # spine and chest between hips (0) and neck (1)
+SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # heights probed for the crotch and the legs' tops
+# The torso's joints as shares of the way up from the hip joints (0) to the neck (1), as
+# artists' rigs place them (Mixamo's auto-rigger puts Hips, Spine and Spine1 at 0.10, 0.28
+# and 0.49; sinbad's and robot_expressive's hand rigs give chests at 0.53 and 0.51): the hips
+# joint a little above the thighs, the chest (VRM's, Mixamo's Spine1) at the torso's middle.
+HIPS_RISE, SPINE_RISE, CHEST_RISE = 0.1, 0.3, 0.5
+CLAVICLE_RISE = 2.0 / 3.0  # where the arms' clavicles leave the spine (Mixamo's Spine2: 0.73)
 HEAD_SHARE = 0.2  # the head joint (skull base) this far from the neck to the head top
 SHOULDER_SHARE = 0.5  # the shoulder joint this far from the spine to the upper arm
 TORSO_WIDTH = (0.55, 0.85)  # the spine's widest radius here: the torso's half width at the arms
@@ -751,12 +757,15 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
     thighs = float(np.mean([lg.thigh @ up for lg in placed]))
     # the pelvis joint sits between the legs' roots, never below them, under the spine's
     # first point at that height (its points below may lie between legs under a coat)
-    level = max(thighs, float(spine.points[0] @ up))
+    torso = max(float(spine.points[-1] @ up) - thighs, 0.0)
+    level = max(thighs + HIPS_RISE * torso, float(spine.points[0] @ up))
     k = _first_at_height(spine, level, up)
     start = float(spine.arc[k])
     pos["hips"] = spine.points[k] + (level - float(spine.points[k] @ up)) * up
-    pos["spine"] = spine.at(start + SPINE_SHARES[0] * (length - start))
-    pos["chest"] = spine.at(start + SPINE_SHARES[1] * (length - start))
+    for bone, share in (("spine", SPINE_RISE), ("chest", CHEST_RISE), ("clavicle", CLAVICLE_RISE)):
+        along = (share - HIPS_RISE) / (1.0 - HIPS_RISE)
+        pos[bone] = spine.at(start + along * (length - start))
+    clavicle = pos.pop("clavicle")
     pos["neck"] = spine.points[-1]
     rise = float((head.points[-1] - pos["neck"]) @ up)  # the head stands on the neck: a
     pos["head"] = pos["neck"] + HEAD_SHARE * rise * up  # boxy head's leaf may be a corner
@@ -764,7 +773,7 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
     half_width = float(np.max(spine.radius[(spine.arc >= TORSO_WIDTH[0] * length)
                                               & (spine.arc <= TORSO_WIDTH[1] * length)]))
     for side, arm in zip(("left", "right"), arms, strict=True):
-        for bone, p in _place_arm(arm, pos["chest"], pos["neck"], half_width, up,
+        for bone, p in _place_arm(arm, clavicle, pos["neck"], half_width, up,
                                   junctions).items():
             pos[side + bone] = p
         if side + "MiddleProximal" not in pos:  # the silhouette showed no finger apart

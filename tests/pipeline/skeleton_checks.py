@@ -56,3 +56,16 @@ def has_spine(skel: Skeleton) -> bool:
 
 def limb_count(skel: Skeleton) -> int:
     return len(leaves(skel))
+
+
+def torso_shares(skel: Skeleton) -> dict[str, float]:
+    """Heights of the hips, spine and chest joints as shares of the way up from the thigh
+    joints (0) to the neck (1), read off the humanoid map."""
+    up = np.asarray(skel.up, np.float64)
+
+    def height(bone: str) -> float:
+        return float(skel.positions[skel.names.index(skel.humanoid[bone])] @ up)
+
+    thighs = 0.5 * (height("leftUpperLeg") + height("rightUpperLeg"))
+    torso = height("neck") - thighs
+    return {b: (height(b) - thighs) / torso for b in ("hips", "spine", "chest")}

@@ -17,6 +17,7 @@ from autoragdoll.pipeline.biped_template import REQUIRED
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import run_pipeline
 from autoragdoll.pipeline.results import Mesh, PipelineResult, frozen_array
+from tests.pipeline.skeleton_checks import torso_shares
 
 
 @functools.cache
@@ -85,10 +86,11 @@ def test_biped_joints_sit_at_the_figures_anatomy() -> None:
     errs = {b: float(np.linalg.norm(_joint(res, b) - np.array(truth[t]))) for b, t in pairs.items()}
     assert max(errs.values()) < 0.1, errs  # 1.75 m figure: within 10 cm
     assert float(np.mean(list(errs.values()))) < 0.05, errs
-    # the spine's joints are evenly spaced from the hips to the neck
-    s = [np.linalg.norm(_joint(res, a) - _joint(res, b)) for a, b in
-         (("hips", "spine"), ("spine", "chest"), ("chest", "neck"))]
-    assert max(s) < 1.2 * min(s)
+    # the torso's joints stand where artists' rigs put them, as shares of the way up from
+    # the hip joints to the neck: the hips a little above the thighs, the chest at the middle
+    shares = torso_shares(res.skeleton)
+    for bone, want in (("hips", 0.1), ("spine", 0.3), ("chest", 0.5)):
+        assert abs(shares[bone] - want) < 0.05, shares
 
 
 def test_hip_joints_rise_from_the_crotch_into_the_pelvis() -> None:

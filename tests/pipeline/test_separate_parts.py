@@ -13,6 +13,7 @@ from autoragdoll.pipeline.geometry import inside_spans
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import PipelineResult
+from tests.pipeline.skeleton_checks import torso_shares
 
 
 def _segment(a: tuple[float, float, float], b: tuple[float, float, float],
@@ -98,7 +99,8 @@ def test_a_fingertip_apart_from_the_hand_extends_the_hand() -> None:
 def test_legs_parting_at_a_coats_hem_keep_their_hips_in_the_pelvis() -> None:
     """The outline's legs part at the coat's hem (0.6 m), far below the body's crotch
     (about 0.85 m): the hip joints still sit at the figure's hips (0.90 m), the pelvis joint
-    between them inside the body (not on the coat's wall), the spine evenly above it."""
+    between them inside the body (not on the coat's wall), the spine's joints at their usual shares
+    of the torso above it."""
     res = _run("coat")
     truth = samples.make("humanoid").joints
     sk = res.skeleton
@@ -107,9 +109,9 @@ def test_legs_parting_at_a_coats_hem_keep_their_hips_in_the_pelvis() -> None:
     for ours, true in (("thigh_l", "hip_l"), ("thigh_r", "hip_r")):
         assert np.linalg.norm(at[ours] - np.asarray(truth[true])) < 0.03, ours
     assert abs(float(at["pelvis"][2])) < 0.05 and at["pelvis"][1] >= at["thigh_l"][1] - 1e-9
-    gaps = [float(np.linalg.norm(at[a] - at[b])) for a, b in
-            (("pelvis", "spine"), ("spine", "chest"), ("chest", "neck"))]
-    assert max(gaps) < 1.2 * min(gaps), gaps
+    shares = torso_shares(sk)  # the coat moves no torso joint from its place
+    for bone, want in (("hips", 0.1), ("spine", 0.3), ("chest", 0.5)):
+        assert abs(shares[bone] - want) < 0.05, shares
 
 
 def test_a_strap_along_an_arm_is_no_limb_and_no_handle() -> None:
