@@ -79,6 +79,43 @@ def skinned_placements(header: dict[str, Any], data: bytes, fmt: str,
     return out
 
 
+def attached_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
+    """Frames of ``scene`` (trimesh's parse of the same file) that draw an unskinned mesh
+    hanging from a skin's joint (the joint node itself or one below it), in a file with a
+    skinned mesh: a helmet, a sword or a shield the artist attached rigidly to a bone. They
+    ride on the body; they are not the body."""
+    nodes = _list(header.get("nodes"))
+    skins = _list(header.get("skins"))
+    if not any(isinstance(n, dict) and _is_index(n.get("skin")) and "mesh" in n for n in nodes):
+        return set()
+    joints = {int(j) for s in skins if isinstance(s, dict) for j in _list(s.get("joints"))
+              if _is_index(j) and j < len(nodes)}
+    parent = _parents(nodes)
+
+    def on_joint(i: int) -> bool:
+        seen = 0
+        while seen <= len(nodes):
+            if i in joints:
+                return True
+            if i not in parent:
+                return False
+            i, seen = parent[i], seen + 1
+        return False
+
+    props = {i for i, n in enumerate(nodes) if isinstance(n, dict) and "mesh" in n
+             and not _is_index(n.get("skin")) and on_joint(i)}
+    index = _frame_indices(nodes)
+    parents = scene.graph.transforms.parents
+    out = set()
+    for frame in scene.graph.nodes_geometry:
+        k = index.get(frame)
+        if k is None:  # a primitive's own frame under a mesh node of several primitives
+            k = index.get(str(parents.get(frame)))
+        if k in props:
+            out.add(str(frame))
+    return out
+
+
 def _same_placement(bind: NDArray[np.float64], node: Any) -> bool:
     """True when the node's own world matrix is the bind matrix to float32 precision (the
     inverse bind matrices' own), as in most exports: the node's is then kept."""

@@ -91,10 +91,11 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
         return None
     minx, miny, maxx, maxy = sil.geometry.bounds
     h, w = maxy - miny, maxx - minx
-    feet = [n for n in leaves if pos[n][1] < miny + FOOT_ZONE * h]
+    toes = _toe_leaves(g, pos, leaves, miny + FOOT_ZONE * h)
+    feet = [n for n in leaves if pos[n][1] < miny + FOOT_ZONE * h and n not in toes]
     if len(_distinct(feet, pos, SIDE_APART * w)) > 2:  # four feet on the ground: not a biped
         return None
-    low = [n for n in leaves if pos[n][1] < miny + LEG_ZONE * h
+    low = [n for n in leaves if pos[n][1] < miny + LEG_ZONE * h and n not in toes
            and _leaf_direction(g, pos, n)[1] < 0.0]
     low.sort(key=lambda n: pos[n][1])
     legs = _leg_pair(low, pos, w)
@@ -124,6 +125,21 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     if abs(centre[0] - crotch[0]) > HEAD_LEAN * (centre[1] - crotch[1]):  # sits at a corner
         return None  # a head far forward of the hips: a camel or a horse, not a biped
     return _Humanoid(legs=legs, head=head, crotch=crotch)
+
+
+def _toe_leaves(g: nx.Graph, pos: dict[int, F64], leaves: list[int], top: float) -> set[int]:
+    """Leaves that are a second corner of one foot: every leaf but the lowest of those whose
+    chains meet at one junction below ``top`` (a boxy shoe's toe and heel)."""
+    by_root: dict[int, list[int]] = {}
+    for n in leaves:
+        root = leaf_chain(g, n)[-1]
+        if pos[n][1] < top and pos[root][1] < top and g.degree(root) >= 3:
+            by_root.setdefault(root, []).append(n)
+    out: set[int] = set()
+    for group in by_root.values():
+        group.sort(key=lambda n: (pos[n][1], n))
+        out.update(group[1:])
+    return out
 
 
 def _above(g: nx.Graph, pos: dict[int, F64], leaf: int, y: float) -> F64:

@@ -17,7 +17,9 @@ faces and unreferenced vertices are dropped, and connected bodies are labelled, 
 body whose bounding box touches the rigged region's box is rigged when it has at least
 ``min_component_share`` of the largest body's area, or when it sticks out of that box
 (a limb of a figure assembled from separate parts). Small bodies inside the region (eyes,
-teeth, nails) and bodies away from it (a prop beside the figure) are kept but not rigged.
+teeth, nails), bodies away from it (a prop beside the figure) and, in a glTF with a skinned
+mesh, unskinned meshes hanging from a skin's joint (a helmet, a sword, a shield) are kept
+but not rigged: they move rigidly with their nearest bone.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import io
 import re
 import struct
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -58,6 +61,7 @@ MERGE_DIGITS = 8
 DEGENERATE_AREA_REL = 1e-14
 # A body touches the rigged region when its box is within this fraction of the largest
 # body's bounding-box diagonal of the region's box.
+SKINNED_SPAN = 0.6  # skinned meshes spanning this share of the box on 2 axes are the body
 TOUCH_MARGIN_REL = 0.05
 # up_axis="auto" picks +Z only when the Z extent is this many times both the X and the Y
 # extent; otherwise +Y.
@@ -128,6 +132,7 @@ class _Part:
     faces: NDArray[np.int64]  # (f, 3)
     uv: NDArray[np.float64] | None  # (k, 2)
     color: NDArray[np.float64] | None  # (4,)
+    attached: bool = False  # an unskinned mesh hanging from a skin's joint (a prop)
 
 
 # ---------------------------------------------------------------------------- public API
@@ -145,9 +150,11 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
         check_gltf_extensions(header)
     check_declared_counts(data, fmt, options)
     scene = _parse(_lenient_text(data, fmt), fmt)
+    attached: set[str] = set()
     if fmt in ("glb", "gltf"):
         placements = bind_pose.skinned_placements(header, data, fmt, scene)
-    parts = _scene_parts(scene, placements)
+        attached = bind_pose.attached_frames(header, scene)
+    parts = _scene_parts(scene, placements, attached)
     if not parts and _sniff(data) is None:
         raise UnreadableMesh(
             f"no geometry parsed from {len(data)} bytes: not valid {fmt} data (garbage or truncated)",
@@ -506,17 +513,19 @@ def _one_line(exc: BaseException) -> str:
     return msg[:MAX_DETAIL_CHARS]
 
 
-def _scene_parts(scene: trimesh.Scene,
-                 placements: dict[str, NDArray[np.float64]]) -> list[_Part]:
+def _scene_parts(scene: trimesh.Scene, placements: dict[str, NDArray[np.float64]],
+                 attached: AbstractSet[str] = frozenset()) -> list[_Part]:
     """Every triangle geometry of the scene placed by its node's world transform, or by
-    ``placements`` (frame -> world matrix: a skinned mesh's bind matrix)."""
+    ``placements`` (frame -> world matrix: a skinned mesh's bind matrix); the frames in
+    ``attached`` are props."""
     parts: list[_Part] = []
     for node in scene.graph.nodes_geometry:
         transform, name = scene.graph[node]
         geom = scene.geometry.get(name)
         if isinstance(geom, trimesh.Trimesh):
             placed = placements.get(node, transform)
-            parts += _geometry_parts(geom, np.asarray(placed, np.float64))
+            parts += [replace(p, attached=str(node) in attached)
+                      for p in _geometry_parts(geom, np.asarray(placed, np.float64))]
     return parts
 
 
@@ -570,6 +579,7 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
         raise EmptyMesh("no triangle geometry found (points or lines only, or nothing)",
                         stage=STAGE)
     verts, faces, uv = _concatenate(parts)
+    prop_face = np.repeat([p.attached for p in parts], [len(p.faces) for p in parts])
     _check_finite(verts)
     verts, faces, uv = _merge_by_position(verts, faces, uv)
     cross = _face_cross(verts, faces)
@@ -579,10 +589,15 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
         raise EmptyMesh("every face is degenerate (zero area)", stage=STAGE)
     if not keep.all():
         faces, cross, double_area = faces[keep], cross[keep], double_area[keep]
+        prop_face = prop_face[keep]
     verts, faces, uv = _drop_unreferenced(verts, faces, uv)
     _check_limits(len(verts), len(faces), options)
     component, areas = _components(len(verts), faces, 0.5 * double_area)
-    rig_mask = _rig_mask(verts, component, areas, options.min_component_share)
+    body_faces = np.bincount(component[faces[:, 0]], weights=~prop_face, minlength=len(areas))
+    props = body_faces == 0
+    if not _spans_figure(verts, faces[~prop_face]):
+        props[:] = False  # a robot of rigid parts on bones: its attached meshes are its body
+    rig_mask = _rig_mask(verts, component, areas, options.min_component_share, props=props)
     return Mesh(
         vertices=frozen_array(verts, np.float64),
         faces=frozen_array(faces, np.int64),
@@ -769,29 +784,43 @@ def _component_boxes(
             np.maximum.reduceat(sorted_verts, starts, axis=0))
 
 
+def _spans_figure(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> bool:
+    """True when ``faces`` (a glTF's skinned meshes) span the whole mesh's box along at least
+    two of its three axes by ``SKINNED_SPAN``: a skinned body, and what hangs rigidly from its
+    bones is carried by it."""
+    if len(faces) == 0:
+        return False
+    used = verts[np.unique(faces)]
+    whole = np.maximum(np.ptp(verts, axis=0), 1e-12)
+    return bool(np.median(np.ptp(used, axis=0) / whole) >= SKINNED_SPAN)
+
+
 def _rig_mask(
     verts: NDArray[np.float64], component: NDArray[np.int64], areas: NDArray[np.float64],
-    min_share: float,
+    min_share: float, props: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.bool_]:
-    """Vertices of the bodies to rig, grown from body 0 (the largest).
+    """Vertices of the bodies to rig, grown from the largest body that is not a prop.
 
     A body joins when its box touches the rigged region (the union box of the bodies
-    chosen so far, grown by a margin) and it is either big (area >= ``min_share`` of body
-    0's) or sticks out of that region (a limb of a figure built from separate parts).
-    Small bodies inside the region (eyes, teeth, nails) and bodies apart from it (props
-    lying beside the figure) are not rigged.
+    chosen so far, grown by a margin) and it is either big (area >= ``min_share`` of the
+    first body's) or sticks out of that region (a limb of a figure built from separate
+    parts). Small bodies inside the region (eyes, teeth, nails), bodies apart from it
+    (props lying beside the figure) and ``props`` (per body: meshes a glTF hangs rigidly
+    from a bone) are not rigged, unless every body is a prop.
     """
     lo, hi = _component_boxes(verts, component, len(areas))
-    margin = TOUCH_MARGIN_REL * float(np.linalg.norm(hi[0] - lo[0]))
-    big = areas >= min_share * areas[0]
+    free = np.ones(len(areas), np.bool_) if props is None or props.all() else ~props
+    first = int(np.flatnonzero(free)[0])
+    margin = TOUCH_MARGIN_REL * float(np.linalg.norm(hi[first] - lo[first]))
+    big = (areas >= min_share * areas[first]) & free
     chosen = np.zeros(len(areas), np.bool_)
-    chosen[0] = True
+    chosen[first] = True
     while True:
         region_lo = lo[chosen].min(axis=0) - margin
         region_hi = hi[chosen].max(axis=0) + margin
         touching = np.all((lo <= region_hi) & (hi >= region_lo), axis=1)
         sticks_out = np.any((lo < region_lo) | (hi > region_hi), axis=1)
-        new = touching & (big | sticks_out) & ~chosen
+        new = touching & (big | sticks_out) & free & ~chosen
         if not new.any():
             return chosen[component]
         chosen |= new

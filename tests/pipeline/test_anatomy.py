@@ -500,3 +500,24 @@ def test_a_quadrupeds_head_runs_to_its_muzzle_not_to_its_ears() -> None:
     head = skel.positions[skel.names.index(skel.quadruped["head"])]
     assert tip[0] > 1.1 and tip[1] < 1.45
     assert 0.75 < head[0] < tip[0]
+
+
+def test_boxy_shoes_with_a_leaf_at_each_corner_are_two_feet() -> None:
+    """Shoes 20 cm wide seen from the front end in two leaves each (the outline's corners,
+    meeting at one junction inside the shoe): four leaves on the ground, yet two feet, and
+    the figure is a biped with its feet in its shoes."""
+    import manifold3d
+
+    base = samples.humanoid()
+    parts = [manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32)))]
+    for ankle in ("ankle_l", "ankle_r"):
+        x, _, z = base.joints[ankle]
+        parts.append(manifold3d.Manifold.cube([0.2, 0.1, 0.3], True).translate([x, 0.05, z + 0.05]))
+    s = samples.Sample(samples._to_trimesh(parts, 24), base.joints, base.parents, "humanoid")
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "biped", skel.diagnostics["classification"]
+    for side, sfx in (("left", "_l"), ("right", "_r")):
+        foot = skel.positions[skel.names.index(skel.humanoid[f"{side}Foot"])]
+        assert abs(float(foot[0]) - s.joints["ankle" + sfx][0]) < 0.08, (side, foot)
