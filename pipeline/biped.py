@@ -110,9 +110,12 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     if crotch is None:
         return None
     margin = max(HEAD_MARGIN_STANCE * (lx[1] - lx[0]), HEAD_MARGIN_WIDTH * w)
-    heads = [n for n in leaves if n not in legs and pos[n][1] > maxy - LEG_ZONE * h
-             and lx[0] - margin <= pos[n][0] <= lx[1] + margin
-             and _leaf_direction(g, pos, n)[1] > HEAD_RISE]
+    tops = [n for n in leaves if n not in legs and pos[n][1] > maxy - LEG_ZONE * h
+            and lx[0] - margin <= pos[n][0] <= lx[1] + margin]
+    rise = {n: float(_leaf_direction(g, pos, n)[1]) for n in tops}
+    # a wide head (a hat's brim, a helmet) ends in leaves at its corners, whose short chains
+    # point sideways from a junction inside the head: they count when no leaf points up
+    heads = [n for n in tops if rise[n] > HEAD_RISE] or [n for n in tops if rise[n] > -HEAD_RISE]
     if not heads:
         return None
     head = max(heads, key=lambda n: pos[n][1])

@@ -521,3 +521,21 @@ def test_boxy_shoes_with_a_leaf_at_each_corner_are_two_feet() -> None:
     for side, sfx in (("left", "_l"), ("right", "_r")):
         foot = skel.positions[skel.names.index(skel.humanoid[f"{side}Foot"])]
         assert abs(float(foot[0]) - s.joints["ankle" + sfx][0]) < 0.08, (side, foot)
+
+
+def test_a_hats_wide_brim_still_crowns_a_biped() -> None:
+    """A flat brim 50 cm wide on the head: the head's leaves are the brim's corners, whose
+    short chains point sideways from a junction inside the head, none of them up; the
+    highest still marks the head, and the figure is a biped with its head under the hat."""
+    import manifold3d
+
+    base = samples.humanoid()
+    parts = [manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32))),
+        manifold3d.Manifold.cube([0.5, 0.05, 0.5], True).translate([0.0, 1.66, 0.0])]
+    s = samples.Sample(samples._to_trimesh(parts, 24), base.joints, base.parents, "humanoid")
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "biped", skel.diagnostics["classification"]
+    head = skel.positions[skel.names.index(skel.humanoid["head"])]
+    assert abs(float(head[0])) < 0.05 and 1.45 < float(head[1]) < 1.75, head
