@@ -142,10 +142,7 @@ def fit_points(mesh: Mesh, skel: Skeleton, owner: I64,
     label = cand[:, 0].copy()
     mixed = np.flatnonzero((cand[:, 1] != cand[:, 0]) | (cand[:, 2] != cand[:, 0]))
     if len(mixed):  # a face within one segment needs no distances
-        ends = bone_ends(skel)
-        dist = np.stack([bone_distance(samples[mixed], cand[mixed, k], skel, ends)
-                         for k in range(3)], axis=1)
-        label[mixed] = cand[mixed, np.argmin(dist, axis=1)]
+        label[mixed] = _nearest_candidate(samples[mixed], cand[mixed], skel)
     return np.vstack([verts[rigged], samples]), np.concatenate([owner[rigged], label])
 
 
@@ -182,12 +179,37 @@ def bone_ends(skel: Skeleton) -> F64:
 
 def bone_distance(points: F64, joint: I64, skel: Skeleton, ends: F64 | None = None) -> F64:
     """Distance from each point to the nearest bone leaving its joint (joint -> a child);
-    ``ends`` is :func:`bone_ends` of the skeleton when already made."""
+    ``ends`` is :func:`bone_ends` of the skeleton when already made.
+
+    Each point is measured against its own joint's bones only (``ends`` repeats them up to
+    the widest joint's count, and a repeat changes no minimum): the same distances."""
     ends = bone_ends(skel) if ends is None else ends
     pos = np.asarray(skel.positions, np.float64)
-    a = np.broadcast_to(pos[joint][:, None, :], (len(joint), ends.shape[1], 3))
-    return np.asarray(geometry.paired_segment_distance(points, a, ends[joint]).min(axis=1),
-                      np.float64)
+    parents = np.asarray(skel.parents, np.int64)
+    width = np.maximum(np.bincount(parents[parents >= 0], minlength=len(parents)), 1)[joint]
+    out = np.empty(len(joint), np.float64)
+    for w in (int(v) for v in np.unique(width)):
+        at = np.flatnonzero(width == w)
+        j = joint[at]
+        a = np.broadcast_to(pos[j][:, None, :], (len(at), w, 3))
+        out[at] = geometry.paired_segment_distance(points[at], a, ends[j, :w]).min(axis=1)
+    return out
+
+
+def _nearest_candidate(points: F64, cand: I64, skel: Skeleton) -> I64:
+    """Of each point's three candidate joints (rows of ``cand``), the one whose bone is
+    nearest, the first on a tie; a candidate equal to an earlier one takes its distance."""
+    ends = bone_ends(skel)
+    dist = np.empty(cand.shape, np.float64)
+    dist[:, 0] = bone_distance(points, cand[:, 0], skel, ends)
+    for k in (1, 2):
+        dist[:, k] = dist[:, 0]
+        for e in range(1, k):
+            same = cand[:, k] == cand[:, e]
+            dist[same, k] = dist[same, e]
+        new = np.flatnonzero((cand[:, k:k + 1] != cand[:, :k]).all(axis=1))
+        dist[new, k] = bone_distance(points[new], cand[new, k], skel, ends)
+    return np.asarray(cand[np.arange(len(cand)), np.argmin(dist, axis=1)], np.int64)
 
 
 def segments(owner: I64) -> tuple[list[int], list[I64]]:

@@ -101,6 +101,7 @@ def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64) -> int:
     adjacent = {(min(a, b), max(a, b)) for a, b in edges}
     held = np.array([f.level(cover) <= 1.0 + COVERAGE_GROW for f in fits])
     seen: dict[tuple[bytes, bytes], bool] = {}  # apart() of pairs of body states tested
+    shares: dict[tuple[bytes, bytes], float] = {}  # overlap() of pairs of body states measured
 
     def is_apart(a: Fit, b: Fit) -> bool:
         key = (_state(a), _state(b))
@@ -108,11 +109,16 @@ def _separate(fits: list[Fit], edges: set[tuple[int, int]], cover: F64) -> int:
             seen[key] = apart(a, b)
         return seen[key]
 
+    def overlap_shares(jointed: list[tuple[int, int]]) -> dict[tuple[int, int], float]:
+        keys = [(_state(fits[a]), _state(fits[b])) for a, b in jointed]
+        todo = {k: p for k, p in zip(keys, jointed, strict=True) if k not in shares}
+        found = overlaps([(fits[a], fits[b]) for a, b in todo.values()])
+        shares.update(zip(todo, found, strict=True))
+        return {p: shares[k] for p, k in zip(jointed, keys, strict=True)}
+
     for rounds in range(MAX_SHRINK_ROUNDS):
         pairs = near_pairs(fits)
-        jointed = [(a, b) for a, b in pairs if (a, b) in adjacent]
-        share = dict(zip(jointed, overlaps([(fits[a], fits[b]) for a, b in jointed]),
-                         strict=True))
+        share = overlap_shares([(a, b) for a, b in pairs if (a, b) in adjacent])
         offenders = [
             (a, b) for a, b in pairs
             if (share[a, b] > ADJACENT_OVERLAP_LIMIT
