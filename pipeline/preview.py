@@ -26,6 +26,8 @@ most 0.36% of the height (median 0.15%) from where the full 3 s took them.
 
 from __future__ import annotations
 
+import math
+
 import mujoco  # imported with the module, never mid-job (a time limit could cut an import short)
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -79,7 +81,7 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     height = float(np.ptp(heights)) if len(heights) else 0.0
     data.qpos[:3] += up * DROP_HEIGHT_SHARE * height
     mujoco.mj_forward(model, data)
-    ids = [model.body(b.name).id for b in doll.bodies]
+    ids = np.array([model.body(b.name).id for b in doll.bodies], np.int64)
     bind_origin = np.array([mjcf.body_origin(doll, i) for i in range(len(doll.bodies))])
     frames = int(round(seconds * fps)) + 1
     times = np.arange(frames, dtype=np.float64) / fps
@@ -93,7 +95,7 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
             steps += _step_to(model, data, float(t))
             rots[f] = data.xmat[ids].reshape(-1, 3, 3)
             origins[f] = data.xpos[ids]
-            points[f] = np.concatenate([data.xpos[ids], data.xipos[ids]])
+            points[f, :len(ids)], points[f, len(ids):] = origins[f], data.xipos[ids]
             if _at_rest(points[: f + 1], frames - 1 - f, window, rest_share * height):
                 rest = f
         else:
@@ -134,7 +136,9 @@ def _at_rest(points: F64, frames_left: int, window: int, tolerance: float) -> bo
     that ``frames_left`` more frames at that rate would move none by ``tolerance``."""
     if frames_left <= 0 or len(points) <= window:
         return False
-    moved = float(np.linalg.norm(points[-window - 1:] - points[-1], axis=-1).max())
+    d = points[-window - 1:] - points[-1]
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]  # np.linalg.norm's sums, in its order
+    moved = math.sqrt(float((x * x + y * y + z * z).max()))
     return moved * frames_left / window < tolerance
 
 
