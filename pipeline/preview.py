@@ -27,6 +27,7 @@ most 0.36% of the height (median 0.15%) from where the full 3 s took them.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import mujoco  # imported with the module, never mid-job (a time limit could cut an import short)
 import numpy as np
@@ -45,6 +46,8 @@ PROGRESS_EVERY_FRAMES = 10
 # the pose (the drop's simulation ends there).
 REST_WINDOW_SECONDS = 1.0 / 3.0
 REST_DRIFT_SHARE = 0.0025
+# Called with the model and its data after every step (see run's ``monitor``).
+Monitor = Callable[[mujoco.MjModel, mujoco.MjData], None]
 
 
 def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
@@ -62,13 +65,16 @@ def driving_bodies(doll: Ragdoll, skel: Skeleton) -> list[int]:
 
 def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_SECONDS,
         fps: int = PREVIEW_FPS, progress: Progress | None = None,
-        model_xml: bytes | None = None, rest_share: float = REST_DRIFT_SHARE) -> PhysicsPreview:
+        model_xml: bytes | None = None, rest_share: float = REST_DRIFT_SHARE,
+        monitor: Monitor | None = None) -> PhysicsPreview:
     """Simulate the drop and sample every joint's world rotation and position.
 
     ``progress(f)`` is called with the share of the frames done every
     PROGRESS_EVERY_FRAMES frames (it may raise to stop the run). ``model_xml`` is
     ``mjcf.to_mjcf(doll, skel)`` when already made. Once the drop is at rest (see
     REST_DRIFT_SHARE; ``rest_share=0`` never) the remaining frames hold its pose.
+    ``monitor(model, data)`` is called after every step (the drop then steps one step a
+    call: the same states, more slowly); bench/bench_preview.py measures with it.
     """
     report = progress or (lambda f: None)
     xml = mjcf.to_mjcf(doll, skel) if model_xml is None else model_xml
@@ -92,7 +98,7 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     steps, rest = 0, -1
     for f, t in enumerate(times):
         if rest < 0:
-            steps += _step_to(model, data, float(t))
+            steps += _step_to(model, data, float(t), monitor)
             rots[f] = data.xmat[ids].reshape(-1, 3, 3)
             origins[f] = data.xpos[ids]
             points[f, :len(ids)], points[f, len(ids):] = origins[f], data.xipos[ids]
@@ -114,8 +120,10 @@ def run(mesh: Mesh, skel: Skeleton, doll: Ragdoll, *, seconds: float = PREVIEW_S
     )
 
 
-def _step_to(model: mujoco.MjModel, data: mujoco.MjData, t: float) -> int:
-    """Step the simulation to time ``t`` (to half a step); the number of steps taken."""
+def _step_to(model: mujoco.MjModel, data: mujoco.MjData, t: float,
+             monitor: Monitor | None = None) -> int:
+    """Step the simulation to time ``t`` (to half a step); the number of steps taken.
+    ``monitor``, when given, sees every step."""
     # The steps in one call: its clock advances as MuJoCo's does (time += timestep a step),
     # so the frames see the same states as stepping one at a time.
     dt = float(model.opt.timestep)
@@ -123,10 +131,16 @@ def _step_to(model: mujoco.MjModel, data: mujoco.MjData, t: float) -> int:
     while clock < t - 0.5 * dt:
         clock += dt
         n += 1
-    if n:
+    if n and monitor is None:
         mujoco.mj_step(model, data, n)
+    elif monitor is not None:
+        for _ in range(n):
+            mujoco.mj_step(model, data)
+            monitor(model, data)
     while data.time < t - 0.5 * dt:  # never taken while the clocks agree
         mujoco.mj_step(model, data)
+        if monitor is not None:
+            monitor(model, data)
         n += 1
     return n
 

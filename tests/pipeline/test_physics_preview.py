@@ -133,6 +133,21 @@ def test_a_drop_at_rest_holds_its_pose_within_the_drift_bound(name: str) -> None
     assert drift < preview.REST_DRIFT_SHARE * height
 
 
+def test_a_monitor_sees_every_step_and_changes_no_state() -> None:
+    """Stepping one step a call for the monitor gives the frames stepping in blocks gives."""
+    result = _run("humanoid")
+    motion = _motion("humanoid")
+    seen: list[float] = []
+    watched = preview.run(result.mesh, result.skeleton, result.ragdoll,
+                          model_xml=result.artifacts["ragdoll.xml"],
+                          monitor=lambda model, data: seen.append(float(data.time)))
+    assert len(seen) == watched.diagnostics["steps"] == motion.diagnostics["steps"]
+    assert np.all(np.diff(seen) > 0.0)
+    assert np.array_equal(watched.positions, motion.positions)
+    assert np.array_equal(watched.rotations, motion.rotations)
+    assert watched.diagnostics == motion.diagnostics
+
+
 def test_a_drop_that_settles_ends_its_simulation_early() -> None:
     """The octopus lands flat and rests within a second: the rest of the preview is held."""
     rest = _motion("octopus").diagnostics["rest_time"]
