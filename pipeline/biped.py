@@ -51,6 +51,7 @@ class Torso:
 
     roles: dict[int, str]
     spine_nodes: set[int]
+    firm: bool = True  # a crotch gap and a head leaf pointing up, not their weaker cues
 
 
 def rebuild(graph: AxisGraph, sil: Silhouette, *, up_alignment: float,
@@ -67,7 +68,7 @@ def rebuild(graph: AxisGraph, sil: Silhouette, *, up_alignment: float,
     if humanoid is None or spine_line is None:
         return None
     roles, spine_nodes = _rebuild_torso(graph, sil, humanoid, spine_line)
-    return Torso(roles, spine_nodes)
+    return Torso(roles, spine_nodes, humanoid.firm)
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,6 +76,7 @@ class _Humanoid:
     legs: tuple[int, int]
     head: int
     crotch: F64  # (2,)
+    firm: bool = True
 
 
 def _leaf_direction(g: nx.Graph, pos: dict[int, F64], leaf: int) -> F64:
@@ -107,6 +109,9 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     if ax[1] - ax[0] > MAX_STANCE * h:  # legs this far apart are fore and hind legs
         return None
     crotch = _crotch(sil, lx, miny, maxy)
+    gap = crotch is not None
+    if crotch is None:
+        crotch = _joined_crotch(g, pos, legs, sil, lx, miny, maxy)
     if crotch is None:
         return None
     margin = max(HEAD_MARGIN_STANCE * (lx[1] - lx[0]), HEAD_MARGIN_WIDTH * w)
@@ -115,7 +120,8 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     rise = {n: float(_leaf_direction(g, pos, n)[1]) for n in tops}
     # a wide head (a hat's brim, a helmet) ends in leaves at its corners, whose short chains
     # point sideways from a junction inside the head: they count when no leaf points up
-    heads = [n for n in tops if rise[n] > HEAD_RISE] or [n for n in tops if rise[n] > -HEAD_RISE]
+    up = [n for n in tops if rise[n] > HEAD_RISE]
+    heads = up or [n for n in tops if rise[n] > -HEAD_RISE]
     if not heads:
         return None
     head = max(heads, key=lambda n: pos[n][1])
@@ -127,7 +133,7 @@ def _humanoid_frame(graph: AxisGraph, sil: Silhouette) -> _Humanoid | None:
     centre = np.mean([pos[n] for n in leaf_chain(g, head)], axis=0)  # a boxy head's leaf
     if abs(centre[0] - crotch[0]) > HEAD_LEAN * (centre[1] - crotch[1]):  # sits at a corner
         return None  # a head far forward of the hips: a camel or a horse, not a biped
-    return _Humanoid(legs=legs, head=head, crotch=crotch)
+    return _Humanoid(legs=legs, head=head, crotch=crotch, firm=gap and bool(up))
 
 
 def _toe_leaves(g: nx.Graph, pos: dict[int, F64], leaves: list[int], top: float) -> set[int]:
@@ -175,9 +181,11 @@ def _leg_pair(low: list[int], pos: dict[int, F64], width: float) -> tuple[int, i
     return None
 
 
-def _crotch(sil: Silhouette, legs_x: list[float], miny: float, maxy: float) -> F64 | None:
+def _crotch(sil: Silhouette, legs_x: list[float], miny: float, maxy: float,
+            lowest: float = CROTCH_MIN) -> F64 | None:
     """Top of the gap between the legs: the highest point of the empty region that opens
-    downwards between the two feet (robust to a trunk or a tail hanging in between)."""
+    downwards between the two feet (robust to a trunk or a tail hanging in between), at
+    least ``lowest`` of the height up."""
     h = maxy - miny
     box = shapely.box(legs_x[0], miny - CROTCH_BOX_PAD * h, legs_x[1], maxy)
     gap = box.difference(sil.geometry)
@@ -190,9 +198,24 @@ def _crotch(sil: Silhouette, legs_x: list[float], miny: float, maxy: float) -> F
         ymax = float(xy[:, 1].max())
         flat = xy[xy[:, 1] >= ymax - CROTCH_FLAT * h]  # a flat-topped gap: take its middle
         top = np.array([0.5 * (flat[:, 0].min() + flat[:, 0].max()), ymax])
-        if top[1] > miny + CROTCH_MIN * h and (best is None or top[1] > best[1]):
+        if top[1] > miny + lowest * h and (best is None or top[1] > best[1]):
             best = top
     return best
+
+
+def _joined_crotch(g: nx.Graph, pos: dict[int, F64], legs: tuple[int, int], sil: Silhouette,
+                   legs_x: list[float], miny: float, maxy: float) -> F64 | None:
+    """Where legs that touch part (a stocky figure's legs side by side, the outline only
+    notched between the feet): the junction their two chains meet at, low in the figure,
+    above a notch that opens between the feet; None otherwise."""
+    roots = {leaf_chain(g, leg)[-1] for leg in legs}
+    if len(roots) != 1:
+        return None
+    root = pos[roots.pop()]
+    if root[1] > miny + LEG_ZONE * (maxy - miny) or not legs_x[0] < root[0] < legs_x[1]:
+        return None
+    notch = _crotch(sil, legs_x, miny, maxy, lowest=0.0)
+    return None if notch is None or notch[1] >= root[1] else root
 
 
 def _spine_line(graph: AxisGraph, sil: Silhouette, hm: _Humanoid, spacing: float) -> F64 | None:

@@ -79,7 +79,8 @@ def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
     if graph.g.number_of_edges() == 0:
         raise DegenerateSkeleton("the chordal axis is empty after pruning", stage=STAGE)
     diag: dict[str, Any] = {"humanoid": torso is not None, "cycles_cut": len(cuts),
-                            "bridges": bridges, "short_branches_pruned": narrow}
+                            "bridges": bridges, "short_branches_pruned": narrow,
+                            "humanoid_firm": torso is not None and torso.firm}
     return _to_branches(graph, boundary, tri.spacing, roles, spine_nodes, before, diag, cuts)
 
 

@@ -99,6 +99,8 @@ def run_pipeline(
     with timer.stage("projection"):
         proj = projection.run(mesh, options=opts)
     sil, tri, axis, (front, side) = _look(mesh, proj, opts, timer, second_looks=True)
+    if axis.diagnostics["humanoid"]:
+        side = None
     if front is not None:  # a standing figure not seen as a biped: look from its front too
         sil2, tri2, axis2, _ = _look(mesh, front, opts, timer)
         if axis2.diagnostics["humanoid"]:
@@ -180,7 +182,9 @@ def _look(mesh: Mesh, view: Projection, opts: PipelineOptions, timer: StageTimer
           ) -> tuple[Silhouette, Triangulation, ChordalAxis,
                      tuple[Projection | None, Projection | None]]:
     """Outline, triangulation and chordal axis along ``view``; with ``second_looks``, and
-    when the axis is not a biped's, the front and side views worth a second look (or None),
+    when the axis is not a biped's, or a biped's found only on weak cues (a wide head's
+    corner for its head, a notch between touching legs for its crotch: a view from three
+    quarters can see a figure so), the front and side views worth a second look (or None),
     timed with the axis."""
     with timer.stage("silhouette"):
         sil = silhouette.run(mesh, view, options=opts)
@@ -191,7 +195,7 @@ def _look(mesh: Mesh, view: Projection, opts: PipelineOptions, timer: StageTimer
             tri, sil, up_alignment=float(abs(mesh.up @ view.basis[1])), options=opts
         )
         again: tuple[Projection | None, Projection | None] = (None, None)
-        if second_looks and not axis.diagnostics["humanoid"]:
+        if second_looks and not axis.diagnostics["humanoid_firm"]:
             again = (projection.front_view(mesh, view, options=opts),
                      projection.side_view(mesh, view, options=opts))
     return sil, tri, axis, again

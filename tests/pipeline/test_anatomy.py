@@ -539,3 +539,23 @@ def test_a_hats_wide_brim_still_crowns_a_biped() -> None:
     assert skel.classification == "biped", skel.diagnostics["classification"]
     head = skel.positions[skel.names.index(skel.humanoid["head"])]
     assert abs(float(head[0])) < 0.05 and 1.45 < float(head[1]) < 1.75, head
+
+
+def test_a_stocky_figures_touching_legs_still_part_at_a_crotch() -> None:
+    """Legs 24 cm thick whose capsules overlap by 3 cm: the outline is only notched between
+    the feet (under 5% of the height, too low for a crotch), yet the two legs' chains meet
+    at one junction above the notch: the figure is a biped, one foot on each side."""
+    import manifold3d
+
+    parts = [samples._capsule((sx * 0.105, 0.12, 0.0), (sx * 0.105, 0.5, 0.0), 0.12, 24)
+             for sx in (1.0, -1.0)]
+    parts += [manifold3d.Manifold.cube([0.5, 0.55, 0.3], True).translate([0.0, 0.75, 0.0]),
+              manifold3d.Manifold.cube([0.45, 0.45, 0.45], True).translate([0.0, 1.25, 0.0])]
+    parts += [samples._capsule((sx * 0.25, 0.9, 0.0), (sx * 0.65, 0.9, 0.0), 0.07, 24)
+              for sx in (1.0, -1.0)]
+    s = samples.Sample(samples._to_trimesh(parts, 24), {}, {}, "stocky")
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "biped", skel.diagnostics["classification"]
+    feet = [skel.positions[skel.names.index(skel.humanoid[f"{side}Foot"])][0]
+            for side in ("left", "right")]
+    assert min(abs(f) for f in feet) > 0.05 and feet[0] * feet[1] < 0, feet
