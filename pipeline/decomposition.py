@@ -16,7 +16,7 @@ from autoragdoll.pipeline.results import CurveSkeleton, Decomposition, Mesh, fro
 
 STAGE = "decomposition"
 CANDIDATES = 24  # nearest axis points scored per vertex
-CHUNK = 65_536  # vertices scored per batch, bounding memory at 200k+ vertices
+CHUNK = 4_096  # vertices scored per batch: temporaries stay in cache, memory bounded
 
 
 def run(mesh: Mesh, curve: CurveSkeleton) -> Decomposition:

@@ -123,7 +123,7 @@ def _sections(vertices: F64, faces: I64, start: F64, axis: F64, length: float, r
 
 def _part(vertices: F64, faces: I64, near: BoolA) -> trimesh.Trimesh | None:
     """The faces touching a ``near`` vertex, as a mesh of their own vertices (None: none)."""
-    touch = faces[near[faces].any(axis=1)]
+    touch = faces[near[faces[:, 0]] | near[faces[:, 1]] | near[faces[:, 2]]]  # any corner
     if len(touch) == 0:
         return None
     used, local = np.unique(touch, return_inverse=True)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +34,8 @@ log = logging.getLogger(__name__)
 TINY = float(np.finfo(np.float64).tiny)  # floor of every denominator
 REL_EPS = 1e-9  # lengths below this share of the model size are zero
 RAY_EPS_REL = 1e-4  # ray start offset and end slack, share of the model size
-DISTANCE_CHUNK = 8_192  # points per block of a point-to-segment distance matrix (fits in cache)
+DISTANCE_CHUNK = 2_048  # points per block of a point-to-segment distance matrix (fits in cache)
+FACE_CHUNK = 16_384  # faces per block of per-face arithmetic (its temporaries stay in cache)
 
 
 # ----------------------------------------------------------------------------- measures
@@ -254,8 +256,26 @@ def triangle_areas(tri: F64) -> F64:
     return corner_areas([[tri[:, c, k] for k in range(3)] for c in range(3)])
 
 
+def _face_blocks(per_face: Callable[[list[list[F64]]], F64], corner: list[list[F64]]) -> F64:
+    """``per_face(corner)`` (m,), computed FACE_CHUNK faces at a time (elementwise: the same
+    numbers, with temporaries that stay in cache)."""
+    m = len(corner[0][0])
+    if m <= FACE_CHUNK:
+        return per_face(corner)
+    first = per_face([[x[:FACE_CHUNK] for x in c] for c in corner])
+    out = np.empty(m, first.dtype)
+    out[:FACE_CHUNK] = first
+    for lo in range(FACE_CHUNK, m, FACE_CHUNK):
+        out[lo:lo + FACE_CHUNK] = per_face([[x[lo:lo + FACE_CHUNK] for x in c] for c in corner])
+    return out
+
+
 def corner_areas(corner: list[list[F64]]) -> F64:
     """Areas (m,) of the triangles of :func:`corners` (the numbers of :func:`triangle_areas`)."""
+    return _face_blocks(_corner_areas, corner)
+
+
+def _corner_areas(corner: list[list[F64]]) -> F64:
     a = [corner[1][k] - corner[0][k] for k in range(3)]  # edge vectors, one coordinate at a time
     b = [corner[2][k] - corner[0][k] for k in range(3)]
     cx = a[1] * b[2] - a[2] * b[1]
@@ -275,6 +295,10 @@ def triple_products(corner: list[list[F64]]) -> F64:
     """(m,) c0 . (c1 x c2) of each face's corners (:func:`corners`): the cross product's
     differences as ``cross_rows`` makes them, the three products summed as numpy's
     ``einsum("fk,fk->f")`` sums them (the first and last, then the middle)."""
+    return _face_blocks(_triple_products, corner)
+
+
+def _triple_products(corner: list[list[F64]]) -> F64:
     a, b, c = corner
     x = b[1] * c[2] - b[2] * c[1]
     y = b[2] * c[0] - b[0] * c[2]

@@ -49,7 +49,14 @@ from autoragdoll.pipeline.errors import (
     UnsupportedExtension,
     UnsupportedFormat,
 )
-from autoragdoll.pipeline.geometry import corners, extent, is_watertight, row_norms, rows_all
+from autoragdoll.pipeline.geometry import (
+    FACE_CHUNK,
+    corners,
+    extent,
+    is_watertight,
+    row_norms,
+    rows_all,
+)
 from autoragdoll.pipeline.options import SUPPORTED_FORMATS, PipelineOptions
 from autoragdoll.pipeline.results import Mesh, frozen_array
 
@@ -694,13 +701,15 @@ def _trimesh_unique_rows(verts: NDArray[np.float64]) -> tuple[NDArray[np.int64],
 def _face_cross(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:
     """(m, 3) edge cross products: face normal times twice the face area (the products
     and differences of ``cross_rows``, from one contiguous array per corner and coordinate)."""
-    c0, c1, c2 = corners(verts, faces)
-    a = [c1[k] - c0[k] for k in range(3)]
-    b = [c2[k] - c0[k] for k in range(3)]
     out = np.empty((len(faces), 3))
-    out[:, 0] = a[1] * b[2] - a[2] * b[1]
-    out[:, 1] = a[2] * b[0] - a[0] * b[2]
-    out[:, 2] = a[0] * b[1] - a[1] * b[0]
+    for lo in range(0, len(faces), FACE_CHUNK):  # blocks of faces: the same numbers
+        c0, c1, c2 = corners(verts, faces[lo:lo + FACE_CHUNK])
+        a = [c1[k] - c0[k] for k in range(3)]
+        b = [c2[k] - c0[k] for k in range(3)]
+        block = out[lo:lo + FACE_CHUNK]
+        block[:, 0] = a[1] * b[2] - a[2] * b[1]
+        block[:, 1] = a[2] * b[0] - a[0] * b[2]
+        block[:, 2] = a[0] * b[1] - a[1] * b[0]
     return out
 
 

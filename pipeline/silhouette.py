@@ -74,7 +74,10 @@ class _VertexTrees:
 
     def over(self, used: I64) -> cKDTree:
         if self._tree is None or self._used is None or not np.array_equal(used, self._used):
-            self._used, self._tree = used, cKDTree(self.points[used])
+            # sliding-midpoint splits, bounds not shrunk to the points: half the build's
+            # cost, and a query's nearest vertices are the same
+            self._used, self._tree = used, cKDTree(self.points[used], balanced_tree=False,
+                                                   compact_nodes=False)
         return self._tree
 
 

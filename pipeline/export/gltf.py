@@ -307,9 +307,12 @@ def float32_weights(joints: NDArray[np.int64], weights: F64) -> tuple[NDArray[np
     total = geometry.row_sums(w)[:, None]
     w = np.where(total > 0.0, w / np.where(total > 0.0, total, 1.0), 0.0)
     w[total[:, 0] <= 0.0, 0] = 1.0
-    order = np.argsort(-w, axis=1, kind="stable")
-    w = np.take_along_axis(w, order, axis=1)
-    j = np.where(w > 0.0, np.take_along_axis(np.asarray(joints, np.int64), order, axis=1), 0)
+    j = np.asarray(joints, np.int64)
+    if not bool((w[:, :-1] >= w[:, 1:]).all()):  # skinning's rows come sorted: no sort to do
+        order = np.argsort(-w, axis=1, kind="stable")
+        w = np.take_along_axis(w, order, axis=1)
+        j = np.take_along_axis(j, order, axis=1)
+    j = np.where(w > 0.0, j, 0)
     w32 = w.astype(np.float32)
     rows = np.arange(len(w32))
     # the smallest non-zero weight takes the residual

@@ -150,14 +150,17 @@ def _cross_lengths(verts: F64, faces: I64) -> F64:
     """Twice each face's area: row_norms(cross_rows(v1 - v0, v2 - v0)), the same products and
     sums, on one contiguous array per coordinate and corner (faster than the rows' columns)."""
     vx, vy, vz = verts.T.copy()
-    f0, f1, f2 = faces.T.copy()
-    x0, y0, z0 = vx[f0], vy[f0], vz[f0]
-    ax, ay, az = vx[f1] - x0, vy[f1] - y0, vz[f1] - z0
-    bx, by, bz = vx[f2] - x0, vy[f2] - y0, vz[f2] - z0
-    cx = ay * bz - az * by
-    cy = az * bx - ax * bz
-    cz = ax * by - ay * bx
-    return np.asarray(np.sqrt(cx * cx + cy * cy + cz * cz), np.float64)
+    out = np.empty(len(faces))
+    for lo in range(0, len(faces), geometry.FACE_CHUNK):  # blocks of faces: the same numbers
+        f0, f1, f2 = faces[lo:lo + geometry.FACE_CHUNK].T.copy()
+        x0, y0, z0 = vx[f0], vy[f0], vz[f0]
+        ax, ay, az = vx[f1] - x0, vy[f1] - y0, vz[f1] - z0
+        bx, by, bz = vx[f2] - x0, vy[f2] - y0, vz[f2] - z0
+        cx = ay * bz - az * by
+        cy = az * bx - ax * bz
+        cz = ax * by - ay * bx
+        out[lo:lo + geometry.FACE_CHUNK] = np.sqrt(cx * cx + cy * cy + cz * cz)
+    return out
 
 
 def vertex_points(pts: F64, group: I64, n_vert: int) -> F64:
