@@ -70,9 +70,39 @@ TRUTH_MODELS = ("cesiumman.glb", "sinbad.glb", "robot_expressive.glb", "fox.glb"
                 "riggedsimple.glb")
 
 
+# Blender-style rigs (Quaternius, KayKit and many hand rigs): "<Bone>.L" / "L.<Bone>", any
+# case; each humanBone's candidate names, first match wins (a wrist joint before a palm's).
+_BLENDER_TORSO = {"hips": ("hips", "pelvis"), "spine": ("spine", "spine1", "abdomen"),
+                  "chest": ("chest", "torso"), "neck": ("neck",), "head": ("head",)}
+_BLENDER_LIMBS = {"Shoulder": ("shoulder",), "UpperArm": ("upperarm",),
+                  "LowerArm": ("lowerarm", "forearm"), "Hand": ("wrist", "hand", "fist"),
+                  "UpperLeg": ("upperleg", "thigh"), "LowerLeg": ("lowerleg", "downleg", "shin"),
+                  "Foot": ("foot", "foor"), "Toes": ("toes", "toe")}
+
+
+def _blender_reference(present: set[str]) -> dict[str, str | int]:
+    """humanBone -> joint name of a Blender-style rig, or {} when a VRM-required bone (the
+    spine aside: such rigs may have none between hips and chest) is missing."""
+    lower = {n.lower(): n for n in sorted(present)}
+    found: dict[str, str | int] = {}
+    for bone, cands in _BLENDER_TORSO.items():
+        hit = next((lower[c] for c in cands if c in lower), None)
+        if hit is not None:
+            found[bone] = hit
+    for side, s in (("left", "l"), ("right", "r")):
+        for bone, cands in _BLENDER_LIMBS.items():
+            hit = next((lower[k] for c in cands for k in (f"{c}.{s}", f"{s}.{c}", f"{c}_{s}")
+                        if k in lower), None)
+            if hit is not None:
+                found[side + bone] = hit
+    ok = all(b in found for b in VRM_REQUIRED if b != "spine")
+    return found if ok else {}
+
+
 def named_reference(names: list[str | None]) -> dict[str, str | int]:
     """humanBone -> joint name, read off a rig named by the Mixamo or Unreal standard (any
-    prefix before Mixamo's names, such as ``mixamorig:`` or ``mixamorig1:``)."""
+    prefix before Mixamo's names, such as ``mixamorig:`` or ``mixamorig1:``), or in Blender's
+    style (``UpperArm.L``)."""
     present = {n for n in names if n}
     for scheme in (bone_names.MIXAMO, bone_names.UNREAL):
         found: dict[str, str | int] = {}
@@ -83,7 +113,7 @@ def named_reference(names: list[str | None]) -> dict[str, str | int]:
                 found[bone] = hit[0]
         if all(b in found for b in VRM_REQUIRED):
             return found
-    return {}
+    return _blender_reference(present)
 
 
 def _local(node: pygltflib.Node) -> np.ndarray:

@@ -39,6 +39,10 @@ ELBOW_SHARE = 0.56  # upper arm / (upper arm + forearm), 0.186 / 0.332 H
 WRIST_SHARE = 0.755  # (upper arm + forearm) / whole arm with hand, 0.332 / 0.44 H
 WRIST_WINDOW = (0.62, 0.88)  # where a narrowing may mark the wrist, by share of the arm
 WRIST_NARROW = 0.85  # the narrowing is this thin against the window's median radius
+# glTF 2.0: "+Y is up ... the front of a glTF asset faces +Z". As a facing cue it weighs as
+# much as toes reaching 6% of the height ahead of the ankles: geometry that tells more wins.
+GLTF_UP, GLTF_FRONT = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+FORMAT_FRONT = 0.06
 SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # heights probed for the crotch and the legs' tops
 # The torso's joints as shares of the way up from the hip joints (0) to the neck (1), as
 # artists' rigs place them (Mixamo's auto-rigger puts Hips, Spine and Spine1 at 0.10, 0.28
@@ -193,7 +197,9 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
     tops = _leg_piece_tops(mesh, legs, float(spine.at(SPINE_SHARES[1] * spine.arc[-1]) @ up), up)
     legs = [_raised_hip(lg, crotch, top, up) for lg, top in zip(legs, tops, strict=True)]
     placed = [_place_leg(lg, verts, heights, up, across, ground, height, leg_r) for lg in legs]
-    forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve)
+    front = GLTF_FRONT if mesh.source_format in ("glb", "gltf") and up @ GLTF_UP > 0.99 else None
+    forward, evidence = _forward(placed, legs, head, verts, up, across, height, roles, curve,
+                                 front)
     placed = [replace(lg, knee=lg.knee + KNEE_FORWARD * leg_r * forward) for lg in placed]
     left = unit(np.cross(up, forward))
     order_legs = sorted(range(2), key=lambda i: -float((legs[i].points[-1]) @ left))
@@ -706,9 +712,11 @@ def _raised_root(limb: LimbPath, chest: F64, neck: F64, half_width: float, up: F
 
 def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts: F64, up: F64,
              across: F64, height: float, roles: dict[str, int],
-             curve: CurveSkeleton) -> tuple[F64, dict[str, Any]]:
+             curve: CurveSkeleton, front: F64 | None = None) -> tuple[F64, dict[str, Any]]:
     """The character's forward (``+across`` or ``-across``) and the evidence: toes reach
-    ahead of the ankles, knees bend forward, the face stands out ahead of the neck."""
+    ahead of the ankles, knees bend forward, the face stands out ahead of the neck, and
+    the file format's own front (``front``: glTF's +Z), which decides when those are weak
+    (a stylised figure's straight legs, boots and a head whose hair or hood reaches back)."""
     toes = 0.0
     for lg in legs:
         if len(lg.foot_points):
@@ -727,7 +735,9 @@ def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts:
         f = (hv - neck) @ across
         face = float(f.max() + f.min())
     cues = {"toes": toes / (2 * height), "knees": knees / (2 * height), "face": face / height}
-    weights = {"toes": 1.0, "knees": 0.5, "face": 0.5}
+    weights = {"toes": 1.0, "knees": 0.5, "face": 0.5, "format": 1.0}
+    if front is not None:
+        cues["format"] = FORMAT_FRONT * float(front @ across)
     score = sum(weights[k] * v for k, v in cues.items())
     total = sum(weights[k] * abs(v) for k, v in cues.items())
     sign = 1.0 if score >= 0 else -1.0

@@ -10,12 +10,13 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pygltflib
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from autoragdoll.pipeline import samples
 from autoragdoll.pipeline.biped_template import REQUIRED
 from autoragdoll.pipeline.options import PipelineOptions
-from autoragdoll.pipeline.orchestrator import run_pipeline
+from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import Mesh, PipelineResult, frozen_array
 from tests.pipeline.skeleton_checks import torso_shares
 
@@ -559,3 +560,48 @@ def test_a_stocky_figures_touching_legs_still_part_at_a_crotch() -> None:
     feet = [skel.positions[skel.names.index(skel.humanoid[f"{side}Foot"])][0]
             for side in ("left", "right")]
     assert min(abs(f) for f in feet) > 0.05 and feet[0] * feet[1] < 0, feet
+
+
+def _blocky(bun: bool, feet: float) -> trimesh.Trimesh:
+    """A blocky figure front-back symmetric but for a bun at the back of its head (``bun``)
+    and box feet ``feet`` m long reaching forward (+z) from the ankles (0: none)."""
+    import manifold3d
+
+    parts = [samples._capsule((sx * 0.11, 0.1, 0.0), (sx * 0.11, 0.75, 0.0), 0.09, 24)
+             for sx in (1.0, -1.0)]
+    parts += [manifold3d.Manifold.cube([0.45, 0.6, 0.28], True).translate([0.0, 1.0, 0.0]),
+              manifold3d.Manifold.cube([0.34, 0.34, 0.34], True).translate([0.0, 1.5, 0.0])]
+    parts += [samples._capsule((sx * 0.22, 1.2, 0.0), (sx * 0.75, 1.2, 0.0), 0.06, 24)
+              for sx in (1.0, -1.0)]
+    if bun:
+        parts.append(manifold3d.Manifold.cube([0.2, 0.2, 0.2], True).translate([0.0, 1.5, -0.22]))
+    if feet:
+        parts += [manifold3d.Manifold.cube([0.12, 0.08, feet], True)
+                  .translate([sx * 0.11, 0.04, feet / 2 - 0.05]) for sx in (1.0, -1.0)]
+    return samples._to_trimesh(parts, 24)
+
+
+def _facing(mesh: trimesh.Trimesh, fmt: str) -> float:
+    """The z of the forward found for ``mesh`` written as ``fmt``."""
+    data = (trimesh.Scene([mesh]).export(file_type="glb") if fmt == "glb"
+            else mesh.export(file_type="obj").encode())
+    skel = run_pipeline(MeshSource(data, fmt), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "biped" and skel.forward is not None
+    return float(skel.forward[2])
+
+
+def test_a_gltf_figure_its_shape_cannot_orient_faces_gltfs_front() -> None:
+    """Straight legs, no feet, and a bun that makes the head reach further back than its
+    face: from the shape alone the figure faces -z, as an OBJ it does; glTF's stated front
+    (+z) outweighs so weak a cue, and the same figure as a GLB faces +z."""
+    figure = _blocky(bun=True, feet=0.0)
+    assert _facing(figure, "obj") < -0.9
+    assert _facing(figure, "glb") > 0.9
+
+
+def test_feet_outweigh_gltfs_front_in_a_turned_figure() -> None:
+    """Feet 36 cm long say which way a figure faces more clearly than the format's
+    convention: turned to face -z, the GLB faces -z."""
+    figure = _blocky(bun=False, feet=0.36)
+    figure.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [0.0, 1.0, 0.0]))
+    assert _facing(figure, "glb") < -0.9
