@@ -6,6 +6,7 @@ import functools
 import io
 import json
 import xml.etree.ElementTree as ET
+from typing import Any
 
 import numpy as np
 import pygltflib
@@ -546,14 +547,8 @@ def test_a_stocky_figures_touching_legs_still_part_at_a_crotch() -> None:
     """Legs 24 cm thick whose capsules overlap by 3 cm: the outline is only notched between
     the feet (under 5% of the height, too low for a crotch), yet the two legs' chains meet
     at one junction above the notch: the figure is a biped, one foot on each side."""
-    import manifold3d
-
-    parts = [samples._capsule((sx * 0.105, 0.12, 0.0), (sx * 0.105, 0.5, 0.0), 0.12, 24)
-             for sx in (1.0, -1.0)]
-    parts += [manifold3d.Manifold.cube([0.5, 0.55, 0.3], True).translate([0.0, 0.75, 0.0]),
-              manifold3d.Manifold.cube([0.45, 0.45, 0.45], True).translate([0.0, 1.25, 0.0])]
-    parts += [samples._capsule((sx * 0.25, 0.9, 0.0), (sx * 0.65, 0.9, 0.0), 0.07, 24)
-              for sx in (1.0, -1.0)]
+    parts = _block_figure(leg=(0.105, 0.12, 0.5, 0.12), torso=(0.5, 0.55, 0.3, 0.75),
+                          head=(0.45, 1.25), arm=(0.9, 0.07, 0.25, 0.65))
     s = samples.Sample(samples._to_trimesh(parts, 24), {}, {}, "stocky")
     skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
     assert skel.classification == "biped", skel.diagnostics["classification"]
@@ -562,17 +557,32 @@ def test_a_stocky_figures_touching_legs_still_part_at_a_crotch() -> None:
     assert min(abs(f) for f in feet) > 0.05 and feet[0] * feet[1] < 0, feet
 
 
+def _block_figure(leg: tuple[float, float, float, float],
+                  torso: tuple[float, float, float, float], head: tuple[float, float],
+                  arm: tuple[float, float, float, float]) -> list[Any]:
+    """Manifold parts of a figure of blocks: capsule legs (x of each, bottom and top centre
+    heights, radius), a box torso (width, height, depth, centre height), a cube head (side,
+    centre height) and capsule arms (height, radius, inner and outer x)."""
+    import manifold3d
+
+    x, bottom, top, r = leg
+    ay, ar, x0, x1 = arm
+    parts = [samples._capsule((sx * x, bottom, 0.0), (sx * x, top, 0.0), r, 24)
+             for sx in (1.0, -1.0)]
+    parts += [manifold3d.Manifold.cube(list(torso[:3]), True).translate([0.0, torso[3], 0.0]),
+              manifold3d.Manifold.cube([head[0]] * 3, True).translate([0.0, head[1], 0.0])]
+    parts += [samples._capsule((sx * x0, ay, 0.0), (sx * x1, ay, 0.0), ar, 24)
+              for sx in (1.0, -1.0)]
+    return parts
+
+
 def _blocky(bun: bool, feet: float) -> trimesh.Trimesh:
     """A blocky figure front-back symmetric but for a bun at the back of its head (``bun``)
     and box feet ``feet`` m long reaching forward (+z) from the ankles (0: none)."""
     import manifold3d
 
-    parts = [samples._capsule((sx * 0.11, 0.1, 0.0), (sx * 0.11, 0.75, 0.0), 0.09, 24)
-             for sx in (1.0, -1.0)]
-    parts += [manifold3d.Manifold.cube([0.45, 0.6, 0.28], True).translate([0.0, 1.0, 0.0]),
-              manifold3d.Manifold.cube([0.34, 0.34, 0.34], True).translate([0.0, 1.5, 0.0])]
-    parts += [samples._capsule((sx * 0.22, 1.2, 0.0), (sx * 0.75, 1.2, 0.0), 0.06, 24)
-              for sx in (1.0, -1.0)]
+    parts = _block_figure(leg=(0.11, 0.1, 0.75, 0.09), torso=(0.45, 0.6, 0.28, 1.0),
+                          head=(0.34, 1.5), arm=(1.2, 0.06, 0.22, 0.75))
     if bun:
         parts.append(manifold3d.Manifold.cube([0.2, 0.2, 0.2], True).translate([0.0, 1.5, -0.22]))
     if feet:
