@@ -602,7 +602,7 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
     component, areas = _components(len(verts), faces, 0.5 * double_area)
     body_faces = np.bincount(component[faces[:, 0]], weights=~prop_face, minlength=len(areas))
     props = body_faces == 0
-    if not _spans_figure(verts, faces[~prop_face]):
+    if props.any() and not _spans_figure(verts, faces[~prop_face]):
         props[:] = False  # a robot of rigid parts on bones: its attached meshes are its body
     rig_mask = _rig_mask(verts, component, areas, options.min_component_share, props=props)
     return Mesh(
@@ -799,7 +799,9 @@ def _spans_figure(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> bool:
     bones is carried by it."""
     if len(faces) == 0:
         return False
-    used = verts[np.unique(faces)]
+    mark = np.zeros(len(verts), np.bool_)
+    mark[faces.reshape(-1)] = True
+    used = verts[mark]
     whole = np.maximum(np.ptp(verts, axis=0), 1e-12)
     return bool(np.median(np.ptp(used, axis=0) / whole) >= SKINNED_SPAN)
 
