@@ -15,7 +15,6 @@ skinned mesh's geometry, the world matrix to place that geometry by.
 
 from __future__ import annotations
 
-import base64
 import struct
 from typing import Any, TypeGuard
 
@@ -198,7 +197,7 @@ def _inverse_binds(header: dict[str, Any], data: bytes, fmt: str, skin: dict[str
     view = views[v] if _is_index(v) and v < len(views) else None
     if not isinstance(view, dict) or not _is_index(view.get("buffer")):
         return None
-    blob = _buffer(header, data, fmt, view["buffer"])
+    blob = glb.buffer_data(header, data, fmt, view["buffer"])
     offset, length = _field(view, "byteOffset", 0), _field(view, "byteLength", 0)
     inner, stride = _field(acc, "byteOffset", 0), _field(view, "byteStride", 4 * MAT4_FLOATS)
     start = offset + inner
@@ -208,35 +207,6 @@ def _inverse_binds(header: dict[str, Any], data: bytes, fmt: str, skin: dict[str
         return None
     rows = [struct.unpack_from(f"<{MAT4_FLOATS}f", blob, start + k * stride) for k in range(count)]
     return np.array(rows, np.float64).reshape(count, 4, 4).transpose(0, 2, 1)
-
-
-def _buffer(header: dict[str, Any], data: bytes, fmt: str, i: int) -> bytes | None:
-    """The bytes of glTF buffer ``i``: the GLB's BIN chunk or a base64 ``data:`` URI."""
-    buffers = _list(header.get("buffers"))
-    buf = buffers[i] if i < len(buffers) else None
-    if not isinstance(buf, dict):
-        return None
-    uri = buf.get("uri")
-    if isinstance(uri, str) and uri.startswith(glb.DATA_URI) and "base64," in uri:
-        try:
-            return base64.b64decode(uri.split("base64,", 1)[1], validate=False)
-        except ValueError:
-            return None
-    if uri is None and fmt == "glb" and i == 0:
-        return _bin_chunk(data)
-    return None
-
-
-def _bin_chunk(data: bytes) -> bytes | None:
-    (json_len,) = struct.unpack_from("<I", data, glb.HEADER_BYTES)
-    start = glb.HEADER_BYTES + glb.CHUNK_HEADER_BYTES + json_len
-    if start + glb.CHUNK_HEADER_BYTES > len(data):
-        return None
-    length, kind = struct.unpack_from("<II", data, start)
-    if kind != glb.CHUNK_BIN:
-        return None
-    body = start + glb.CHUNK_HEADER_BYTES
-    return data[body:body + length]
 
 
 def _list(value: Any) -> list[Any]:

@@ -7,6 +7,7 @@ and image must be inside the upload (the GLB's BIN chunk or a base64 ``data:`` U
 
 from __future__ import annotations
 
+import base64
 import json
 import struct
 from typing import Any
@@ -38,6 +39,14 @@ def pack(json_chunk: bytes, bin_chunk: bytes | bytearray) -> bytes:
         struct.pack("<II", len(text), CHUNK_JSON), text,
         struct.pack("<II", len(blob), CHUNK_BIN), blob,
     ])
+
+
+def pack_json(json_chunk: bytes) -> bytes:
+    """A GLB of a JSON chunk alone (every buffer a URI)."""
+    text = json_chunk + b" " * (-len(json_chunk) % ALIGN)
+    total = HEADER_BYTES + CHUNK_HEADER_BYTES + len(text)
+    return b"".join([struct.pack("<III", GLB_MAGIC, GLB_VERSION, total),
+                     struct.pack("<II", len(text), CHUNK_JSON), text])
 
 
 def json_chunk(data: bytes) -> bytes:
@@ -95,3 +104,34 @@ def check_self_contained(data: bytes, fmt: str, *, stage: str = "mesh_loading") 
                     "self-contained files (GLB or data: URIs) are accepted", stage=stage)
             if "base64," not in uri:
                 raise UnreadableMesh(f"{what} has a data: URI that is not base64", stage=stage)
+
+
+def buffer_data(header: dict[str, Any], data: bytes, fmt: str, i: int) -> bytes | None:
+    """The bytes of glTF buffer ``i``: the GLB's BIN chunk or a base64 ``data:`` URI; None
+    when it has neither."""
+    buffers = header.get("buffers")
+    buf = buffers[i] if isinstance(buffers, list) and 0 <= i < len(buffers) else None
+    if not isinstance(buf, dict):
+        return None
+    uri = buf.get("uri")
+    if isinstance(uri, str) and uri.startswith(DATA_URI) and "base64," in uri:
+        try:
+            return base64.b64decode(uri.split("base64,", 1)[1], validate=False)
+        except ValueError:
+            return None
+    if uri is None and fmt == "glb" and i == 0:
+        return bin_chunk(data)
+    return None
+
+
+def bin_chunk(data: bytes) -> bytes | None:
+    """The BIN chunk of a complete GLB (the chunk after the JSON one); None when absent."""
+    (json_len,) = struct.unpack_from("<I", data, HEADER_BYTES)
+    start = HEADER_BYTES + CHUNK_HEADER_BYTES + json_len
+    if start + CHUNK_HEADER_BYTES > len(data):
+        return None
+    length, kind = struct.unpack_from("<II", data, start)
+    if kind != CHUNK_BIN:
+        return None
+    body = start + CHUNK_HEADER_BYTES
+    return data[body:body + length]

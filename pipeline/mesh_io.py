@@ -37,8 +37,9 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from autoragdoll.pipeline import bind_pose, glb
+from autoragdoll.pipeline import bind_pose, draco, glb
 from autoragdoll.pipeline.errors import (
     EmptyMesh,
     ExternalReference,
@@ -151,11 +152,17 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
     if len(data) == 0:
         raise EmptyMesh("upload is empty (0 bytes)", stage=STAGE)
     placements: dict[str, NDArray[np.float64]] = {}
+    quantum = 0.0
     if fmt in ("glb", "gltf"):
         glb.check_self_contained(data, fmt, stage=STAGE)
         header = glb.read_json(data, fmt, stage=STAGE)
         check_gltf_extensions(header)
     check_declared_counts(data, fmt, options)
+    if fmt in ("glb", "gltf"):
+        draco.check_payloads(header, data, fmt, max_vertices=vertex_cap(options),
+                             max_faces=options.max_faces)
+        data, header, quantum = draco.decompress(data, fmt, header,
+                                                 max_elements=vertex_cap(options))
     scene = _parse(_lenient_text(data, fmt), fmt)
     attached: set[str] = set()
     if fmt in ("glb", "gltf"):
@@ -169,7 +176,7 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
         )
     if fmt == "off":
         _check_off_counts(data, parts)
-    return _build(parts, fmt=fmt, options=options)
+    return _build(parts, fmt=fmt, options=options, quantum=quantum)
 
 
 def to_metres(mesh: Mesh, unit_scale: float) -> Mesh:
@@ -269,7 +276,7 @@ def check_declared_counts(data: bytes, fmt: str, options: PipelineOptions, *,
     vertices to three per allowed face (seams split vertices, the cleaned mesh is held to
     ``max_vertices`` later)."""
     max_faces = options.max_faces
-    max_verts = max(options.max_vertices, VERTICES_PER_FACE * max_faces)
+    max_verts = vertex_cap(options)
     if fmt in ("gltf", "glb"):
         verts, faces = _gltf_declared(data, fmt, max_verts)
     else:
@@ -280,6 +287,12 @@ def check_declared_counts(data: bytes, fmt: str, options: PipelineOptions, *,
     if verts > max_verts:
         raise MeshTooLarge(f"the {fmt} file declares {verts} vertices, limit is "
                            f"{VERTICES_PER_FACE} per allowed face ({max_verts})", stage=stage)
+
+
+def vertex_cap(options: PipelineOptions) -> int:
+    """Most vertices a file may hold before cleaning: three per allowed face, at least
+    ``max_vertices``."""
+    return max(options.max_vertices, VERTICES_PER_FACE * options.max_faces)
 
 
 def _declared_elements(data: bytes, fmt: str) -> tuple[int, int]:
@@ -314,25 +327,30 @@ def _lenient_text(data: bytes, fmt: str) -> bytes:
 
 
 def check_gltf_extensions(header: Any, *, stage: str = STAGE) -> None:
-    """Refuse geometry compression (Draco, meshopt): required by the file, or on a primitive
-    whose positions have no plain data to fall back on."""
+    """Refuse geometry compression the pipeline cannot decode (meshopt; Draco where DracoPy
+    is not installed): required by the file, or on a primitive whose positions have no plain
+    data to fall back on."""
     if not isinstance(header, dict):
         return
+    decodable = {draco.EXTENSION} if draco.available() else set()
     required = header.get("extensionsRequired")
-    needed = [e for e in (required if isinstance(required, list) else []) if e in COMPRESSION_EXTENSIONS]
+    needed = [e for e in (required if isinstance(required, list) else [])
+              if e in COMPRESSION_EXTENSIONS and e not in decodable]
     accessors = _list(header.get("accessors"))
     for mesh in _list(header.get("meshes")):
         for prim in _list(mesh.get("primitives") if isinstance(mesh, dict) else None):
             ext = prim.get("extensions") if isinstance(prim, dict) else None
-            if isinstance(ext, dict) and "KHR_draco_mesh_compression" in ext:
+            if isinstance(ext, dict) and draco.EXTENSION in ext:
                 pos = _attr(prim, "POSITION")
                 acc = accessors[pos] if pos is not None and 0 <= pos < len(accessors) else None
-                if not isinstance(acc, dict) or acc.get("bufferView") is None:
-                    needed.append("KHR_draco_mesh_compression")
+                if (not isinstance(acc, dict) or acc.get("bufferView") is None) \
+                        and draco.EXTENSION not in decodable:
+                    needed.append(draco.EXTENSION)
     if needed:
+        hint = " (the Draco decoder, DracoPy, is not installed)" if draco.EXTENSION in needed else ""
         raise UnsupportedExtension(
             f"the glTF needs {', '.join(sorted(set(map(str, needed))))} (compressed geometry), "
-            "which is not supported; export it without mesh compression", stage=stage)
+            f"which is not supported{hint}; export it without mesh compression", stage=stage)
 
 
 def _gltf_declared(data: bytes, fmt: str, max_elements: int) -> tuple[int, int]:
@@ -580,8 +598,11 @@ def _base_color(geom: trimesh.Trimesh) -> NDArray[np.float64] | None:
 # ---------------------------------------------------------------------------- building
 
 
-def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
-    """Concatenate, validate, clean and label the parts into a frozen Mesh."""
+def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions,
+           quantum: float = 0.0) -> Mesh:
+    """Concatenate, validate, clean and label the parts into a frozen Mesh. ``quantum`` > 0
+    (quantized geometry: Draco) also welds vertices within that share of the largest part's
+    size, as the seams between separately quantized parts need."""
     if not parts:
         raise EmptyMesh("no triangle geometry found (points or lines only, or nothing)",
                         stage=STAGE)
@@ -589,6 +610,8 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions) -> Mesh:
     prop_face = np.repeat([p.attached for p in parts], [len(p.faces) for p in parts])
     _check_finite(verts)
     verts, faces, uv = _merge_by_position(verts, faces, uv)
+    if quantum > 0.0:
+        verts, faces, uv = _weld(verts, faces, uv, quantum * _largest_extent(parts))
     cross = _face_cross(verts, faces)
     double_area = row_norms(cross)
     keep = _nondegenerate(verts, faces, double_area)
@@ -653,6 +676,25 @@ def _merge_by_position(
     """One vertex per distinct position (the first one's uv is kept)."""
     unique, inverse = _unique_rows(verts)
     return verts[unique], inverse[faces], None if uv is None else uv[unique]
+
+
+def _weld(verts: NDArray[np.float64], faces: NDArray[np.int64], uv: NDArray[np.float64] | None,
+          tolerance: float) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64] | None]:
+    """One vertex per cluster of vertices within ``tolerance`` of each other (the first
+    one's position and uv are kept)."""
+    pairs = cKDTree(verts).query_pairs(tolerance, output_type="ndarray")
+    if not len(pairs):
+        return verts, faces, uv
+    n = len(verts)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    _, first, inverse = np.unique(label, return_index=True, return_inverse=True)
+    return verts[first], inverse[faces], None if uv is None else uv[first]
+
+
+def _largest_extent(parts: list[_Part]) -> float:
+    """The largest bounding-box side of any part."""
+    return max(float(np.ptp(p.vertices, axis=0).max()) for p in parts if len(p.vertices))
 
 
 _MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F], np.uint64)  # odd multipliers

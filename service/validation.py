@@ -13,9 +13,14 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from autoragdoll.pipeline import glb
+from autoragdoll.pipeline import draco, glb
 from autoragdoll.pipeline.errors import EmptyMesh
-from autoragdoll.pipeline.mesh_io import check_declared_counts, check_gltf_extensions, detect_format
+from autoragdoll.pipeline.mesh_io import (
+    check_declared_counts,
+    check_gltf_extensions,
+    detect_format,
+    vertex_cap,
+)
 from autoragdoll.pipeline.options import PipelineOptions
 
 MAX_FILENAME_CHARS = 255
@@ -101,9 +106,13 @@ def check_mesh_upload(data: bytes, filename: str, options: PipelineOptions | Non
     if not data:
         raise EmptyMesh("upload is empty (0 bytes)", stage=STAGE)
     fmt = detect_format(data, filename)
+    opts = options or PipelineOptions()
     if fmt in ("gltf", "glb"):
         check_gltf_header(data, fmt)
-    check_declared_counts(data, fmt, options or PipelineOptions(), stage=STAGE)
+    check_declared_counts(data, fmt, opts, stage=STAGE)
+    if fmt in ("gltf", "glb"):
+        draco.check_payloads(glb.read_json(data, fmt, stage=STAGE), data, fmt,
+                             max_vertices=vertex_cap(opts), max_faces=opts.max_faces, stage=STAGE)
     return fmt
 
 

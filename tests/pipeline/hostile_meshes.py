@@ -73,8 +73,16 @@ def glb_buffer_longer_than_bin() -> bytes:
     return as_glb(*gltf_doc(byte_length=1 << 30))
 
 
-def draco_required() -> bytes:
-    return as_glb(*gltf_doc(extensions_required=["KHR_draco_mesh_compression"]))
+def draco_garbage() -> bytes:
+    """A primitive whose Draco payload is random bytes (no Draco header)."""
+    doc, blob = gltf_doc(extensions_required=["KHR_draco_mesh_compression"])
+    payload = np.random.default_rng(7).integers(0, 256, 64, dtype=np.uint8).tobytes()
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(payload)})
+    doc["buffers"][0]["byteLength"] = len(blob) + len(payload)
+    doc["meshes"][0]["primitives"][0]["extensions"] = {
+        "KHR_draco_mesh_compression": {"bufferView": 1, "attributes": {"POSITION": 0}}}
+    del doc["accessors"][0]["bufferView"]
+    return as_glb(doc, blob + payload)
 
 
 def meshopt_required() -> bytes:
@@ -143,7 +151,7 @@ HOSTILE: dict[str, tuple[Callable[[], bytes], str, str]] = {
     "glb-lying-bin-chunk": (glb_lying_bin_chunk, "a.glb", "unreadable-mesh"),
     "glb-lying-json-chunk": (glb_lying_json_chunk, "a.glb", "unreadable-mesh"),
     "glb-buffer-past-bin": (glb_buffer_longer_than_bin, "a.glb", "unreadable-mesh"),
-    "draco-required": (draco_required, "a.glb", "unsupported-extension"),
+    "draco-garbage": (draco_garbage, "a.glb", "unreadable-mesh"),
     "meshopt-required": (meshopt_required, "a.gltf", "unsupported-extension"),
     "deep-json-gltf": (deep_gltf, "a.gltf", "unreadable-mesh"),
     "5m-faces-on-one-vertex": (fan_on_one_vertex, "a.obj", "mesh-too-large"),

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from autoragdoll.pipeline import mesh_io
+from autoragdoll.pipeline import draco, mesh_io
 from autoragdoll.pipeline.errors import PipelineError
 from autoragdoll.pipeline.options import PipelineOptions
 from tests.pipeline.hostile_meshes import (
@@ -81,7 +81,10 @@ def test_a_plain_triangle_glb_still_loads() -> None:
     assert len(mesh.vertices) == 3 and len(mesh.faces) == 1
 
 
-def test_draco_on_a_primitive_without_fallback_data_is_refused() -> None:
+def test_draco_without_the_decoder_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where DracoPy is not installed, a Draco primitive with no plain positions to fall
+    back on is an unsupported extension, and the message says what is missing."""
+    monkeypatch.setattr(draco, "available", lambda: False)
     doc, blob = gltf_doc()
     doc["meshes"][0]["primitives"][0]["extensions"] = {
         "KHR_draco_mesh_compression": {"bufferView": 0, "attributes": {"POSITION": 0}}}
@@ -90,6 +93,7 @@ def test_draco_on_a_primitive_without_fallback_data_is_refused() -> None:
         load(as_glb(doc, blob), "glb")
     assert info.value.code == "unsupported-extension"
     assert "KHR_draco_mesh_compression" in info.value.detail
+    assert "DracoPy" in info.value.detail
 
 
 def test_a_large_data_uri_loads_within_bounded_memory() -> None:

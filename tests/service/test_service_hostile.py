@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_stack import sample_bytes, settings_kwargs, submit
 
+from autoragdoll.pipeline import glb, samples
 from autoragdoll.service.api.errors import ProblemError
 from autoragdoll.service.api.routes.artifacts import parse_range
 from autoragdoll.service.app import create_app
@@ -116,3 +117,19 @@ def test_range_positions_past_the_digit_limit(header: str) -> None:
         assert exc.document["status"] == 416
     else:
         assert span == (0, 99)
+
+
+def test_a_draco_glb_is_accepted_and_one_over_the_caps_is_413(client: TestClient) -> None:
+    """Draco decodes in the worker; at upload only each payload's own header is read, and
+    held to the server's caps however small the JSON's counts claim to be."""
+    from tests.pipeline.draco_files import compress
+
+    packed = compress(bytes(samples.humanoid(segments=10).mesh.export(file_type="glb")))
+    assert submit(client, packed, "figure.glb").status_code == 202
+    doc = json.loads(glb.json_chunk(packed))
+    for accessor in doc["accessors"]:
+        accessor["count"] = min(accessor["count"], 3)
+    lying = glb.pack(json.dumps(doc).encode(), glb.bin_chunk(packed) or b"")
+    r = submit(client, lying, "figure.glb", options={"max_faces": 100})
+    assert_problem(r, 413, "mesh-too-large")
+    assert "Draco primitive" in r.json()["detail"]
