@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pygltflib
 
-from autoragdoll.pipeline import bind_pose, bone_names, glb, samples
+from autoragdoll.pipeline import bind_pose, bone_names, draco, glb, samples
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
 from autoragdoll.pipeline.results import Skeleton
@@ -189,11 +189,22 @@ def _accessor(g: pygltflib.GLTF2, blob: bytes, i: int, width: int) -> np.ndarray
     return out / _NORMALIZED[acc.componentType] if acc.normalized else out
 
 
+def _plain_gltf(path: Path) -> tuple[pygltflib.GLTF2, bytes]:
+    """The file as pygltflib reads it, Draco-compressed primitives decoded first, and its
+    binary buffer."""
+    data, fmt = path.read_bytes(), path.suffix[1:].lower()
+    plain, _, _ = draco.decompress(data, fmt, glb.read_json(data, fmt), max_elements=10**8)
+    if plain is not data:
+        g = pygltflib.GLTF2.load_from_bytes(plain)
+        return g, g.binary_blob()
+    g = pygltflib.GLTF2().load(str(path))
+    return g, g.binary_blob()
+
+
 def rig_controls(path: Path) -> set[str]:
     """Names of skin joints that move no vertex and hang from none that does: IK pole
     targets and control roots placed away from the body, which are no joint of it."""
-    g = pygltflib.GLTF2().load(str(path))
-    blob = g.binary_blob()
+    g, blob = _plain_gltf(path)
     moving: set[int] = set()
     for node in g.nodes:
         if node.skin is None or node.mesh is None:
