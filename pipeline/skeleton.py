@@ -41,6 +41,8 @@ STAGE = "skeleton"
 RDP_SHARE = 0.35  # simplification tolerance as a share of the branch's median radius
 LONG_LIMB = 7.0  # a leaf branch longer than this many radii gets a middle joint
 GROUND_SHARE = 0.15  # leaves this low (share of the height) end legs
+FLEX_SEGMENT = 0.15  # with no template, trunk bones are at most this share of the axis's length
+TRUNK_SHARE = 0.9  # ...on paths at least this share as long as the longest (the trunk)
 MIN_BONE = 1.0  # middle joints at least this many median radii apart along the axis
 UPRIGHT_DEG = 30.0  # a single chain whose ends lie this close to the up axis stands up
 BLOB = 3.0  # a branch shorter than this many radii (a head, a bump) gets no middle joint
@@ -85,14 +87,18 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
     fixed = {int(n) for pair in axis.loops for n in pair}
     fixed |= {int(new) for new, old in curve.node_copies if int(old) in fixed}
     curve = straighten_tips(curve, keep=frozenset(fixed))
-    joints = _place_joints(curve, np.deg2rad(options.bend_angle_deg))
-    if len(joints.positions) < 2:
-        raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
     template = biped_template.build(mesh, axis, curve)
     kind = classification.classify(mesh, curve, biped_found=template is not None,
                                    loops=axis.loops)
     if kind.kind == "quadruped":
         template = quadruped_template.build(mesh, curve, loops=axis.loops)
+        if template is None:  # four feet, but no two leg pairs and a head among them
+            kind = classification.Classification(
+                "other", {**kind.evidence, "quadruped_template": False})
+    joints = _place_joints(curve, np.deg2rad(options.bend_angle_deg),
+                           flexible=kind.kind == "other")
+    if len(joints.positions) < 2:
+        raise DegenerateSkeleton("fewer than two joints were found", stage=STAGE)
     up = np.asarray(mesh.up, np.float64)
     template_roles: dict[int, str] = {}
     if template is not None:
@@ -379,11 +385,17 @@ def straighten_tips(curve: CurveSkeleton, keep: frozenset[int] = frozenset()) ->
                    branches=tuple(frozen_array(p, np.float64) for p in branches))
 
 
-def _place_joints(curve: CurveSkeleton, angle: float) -> _Joints:
-    """One joint per used curve node plus middle joints at bends and along long limbs."""
+def _place_joints(curve: CurveSkeleton, angle: float, *, flexible: bool = False) -> _Joints:
+    """One joint per used curve node plus middle joints at bends and along long limbs;
+    ``flexible`` (a body plan with no template: fish, snakes, whales) also splits the trunk's
+    bones (the longest path through the axis tree) that are longer than :data:`FLEX_SEGMENT`
+    of the axis's extent along its principal direction, and than the trunk is thick, evenly:
+    a long straight body and tail still bend along their length."""
     degree = np.bincount(curve.branch_nodes.ravel(), minlength=len(curve.nodes))
     positions: list[F64] = []
     node_joint: dict[int, int] = {}
+    trunk = _trunk_branches(curve) if flexible else set()
+    scale = _principal_extent(np.vstack([np.asarray(b, np.float64) for b in curve.branches]))
 
     def joint_of_node(n: int) -> int:
         if n not in node_joint:
@@ -396,7 +408,11 @@ def _place_joints(curve: CurveSkeleton, angle: float) -> _Joints:
     for b, pts in enumerate(curve.branches):
         a, z = (int(x) for x in curve.branch_nodes[b])
         leaf = degree[a] == 1 or degree[z] == 1
-        middle = _middle_indices(pts, np.asarray(curve.branch_radius[b]), angle, leaf)
+        radius = np.asarray(curve.branch_radius[b])
+        middle = _middle_indices(pts, radius, angle, leaf)
+        if b in trunk:
+            floor = MIN_BONE * float(np.median(radius)) if len(radius) else 0.0
+            middle = _flex_joints(pts, middle, max(FLEX_SEGMENT * scale, floor))
         chain = [joint_of_node(a)]
         for i in middle:
             chain.append(len(positions))
@@ -420,6 +436,52 @@ def _middle_indices(pts: F64, radius: F64, angle: float, leaf: bool) -> list[int
     if leaf:
         inner = _add_limb_middle(pts, radius, inner)
     return _spaced(pts, sorted(inner), MIN_BONE * float(np.median(radius)))
+
+
+def _principal_extent(points: F64) -> float:
+    """Extent of ``points`` (n, 3) along their principal direction: the same turned."""
+    if len(points) < 2:
+        return 0.0
+    c = points - points.mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    return float(np.ptp(c @ vt[0]))
+
+
+def _trunk_branches(curve: CurveSkeleton) -> set[int]:
+    """Branches on a path (by arc length) through the curve skeleton's tree at least
+    TRUNK_SHARE as long as its longest: the body and whatever continues it, and alike for
+    each of a symmetric shape's like limbs."""
+    g = nx.minimum_spanning_tree(biped_template.curve_graph(curve), weight="length")
+    reach: dict[tuple[int, int], float] = {}  # (u, v): longest path from v away from u
+
+    def away(u: int, v: int) -> float:
+        if (u, v) not in reach:
+            reach[(u, v)] = max((g.edges[v, w]["length"] + away(v, w)
+                                 for w in g.neighbors(v) if w != u), default=0.0)
+        return reach[(u, v)]
+
+    through = {int(g.edges[u, v]["branch"]): away(v, u) + g.edges[u, v]["length"] + away(u, v)
+               for u, v in g.edges}
+    longest = max(through.values(), default=0.0)
+    return {b for b, length in through.items() if length >= TRUNK_SHARE * longest}
+
+
+def _flex_joints(pts: F64, inner: list[int], step: float) -> list[int]:
+    """``inner`` plus evenly spaced joints splitting every bone between them (and the branch's
+    ends) that is longer than ``step``."""
+    if len(pts) < 3 or step <= 0.0:
+        return inner
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    ends = [0, *inner, len(pts) - 1]
+    added: list[int] = []
+    for a, b in zip(ends[:-1], ends[1:], strict=True):
+        pieces = int(np.ceil((s[b] - s[a]) / step - 1e-9))
+        for k in range(1, pieces):
+            target = s[a] + (s[b] - s[a]) * k / pieces
+            i = int(np.clip(np.searchsorted(s, target), a + 1, b - 1))
+            if a < i < b:
+                added.append(i)
+    return sorted(set(inner) | set(added))
 
 
 def _spaced(pts: F64, inner: list[int], gap: float) -> list[int]:

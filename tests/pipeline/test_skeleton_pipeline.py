@@ -10,7 +10,7 @@ import trimesh
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from autoragdoll.pipeline import samples
+from autoragdoll.pipeline import samples, skeleton
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import run_pipeline
 from autoragdoll.pipeline.results import Mesh, PipelineResult, frozen_array
@@ -202,6 +202,11 @@ def _cylinder_mesh(radius: float, length: float) -> Mesh:
     tm = trimesh.Trimesh(np.asarray(mm.vert_properties)[:, :3], np.asarray(mm.tri_verts))
     tm.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1.0, 0.0, 0.0]))
     tm.apply_transform(trimesh.transformations.rotation_matrix(0.4, [0.0, 1.0, 0.0]))
+    return _mesh_of(tm)
+
+
+def _mesh_of(tm: trimesh.Trimesh) -> Mesh:
+    """A single-part, fully rigged, y-up Mesh of ``tm``."""
     n = len(tm.vertices)
     return Mesh(vertices=frozen_array(tm.vertices, np.float64),
                 faces=frozen_array(tm.faces, np.int64),
@@ -215,19 +220,23 @@ def _cylinder_mesh(radius: float, length: float) -> Mesh:
 def test_flat_ended_cylinder_is_a_straight_chain_with_its_joint_in_the_middle() -> None:
     """A straight, flat-capped, upright cylinder (radius 1, length 9): the outline's square
     corners must not pull the tips off the axis or read as bends, and with no narrowing the
-    middle joint is at the middle. It stands, so it is rooted at its base; by default its
-    top tip is not written."""
+    middle joint is at the middle. Nothing about it fits a template, so it is a flexible
+    chain: its bones split evenly, none longer than FLEX_SEGMENT of its length. It stands,
+    so it is rooted at its base; by default its top tip is not written."""
     res = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions(end_joints=True))
     pos = res.skeleton.positions
     off_axis = np.linalg.norm(pos[:, [0, 2]], axis=1)
     assert off_axis.max() < 0.15
     heights = np.sort(pos[:, 1])
-    assert len(pos) == 3
-    assert abs(heights[1]) < 0.45
-    assert heights[0] < -4.0 and heights[2] > 4.0
+    assert len(pos) % 2 == 1 and len(pos) >= 5
+    assert abs(heights[len(pos) // 2]) < 0.45
+    assert heights[0] < -4.0 and heights[-1] > 4.0
+    gaps = np.diff(heights)
+    assert gaps.max() <= skeleton.FLEX_SEGMENT * 9.0 * 1.05 and gaps.min() > 0.6 * gaps.max()
     assert pos[res.skeleton.root, 1] == heights[0]
+    assert list(res.skeleton.parents[1:]) == list(range(len(pos) - 1))  # one chain up
     short = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions()).skeleton
-    np.testing.assert_allclose(short.positions, pos[:2])
+    np.testing.assert_allclose(short.positions, pos[:-1])
 
 
 def test_an_end_joint_past_a_limbs_cap_moves_in_to_the_cap_not_the_limbs_middle() -> None:
@@ -250,3 +259,54 @@ def test_an_end_joint_past_a_limbs_cap_moves_in_to_the_cap_not_the_limbs_middle(
     assert np.allclose(fixed[0], axis[0])  # the axis's last point inside, at the cap
     assert np.allclose(fixed[1], joints[1])  # inside: untouched
     assert np.hypot(fixed[2, 0], fixed[2, 2]) < 0.01 and abs(fixed[2, 1] - 0.307) < 2e-3
+
+
+def _fish_mesh(turn_deg: float = 0.0, scale: float = 1.0) -> Mesh:
+    """A fish lying along x (body 10 long, 1.6 thick, tapering to a tail), with a dorsal fin
+    and a pair of pectoral fins: no template fits it; turned about up and scaled."""
+    body = [samples._capsule((-5.0 + i, 0.0, 0.0), (-4.0 + i, 0.0, 0.0), 1.6 - 0.12 * i, 24)
+            for i in range(9)]
+    tail = samples._blob([(4.0, 0.0, 0.0), (5.6, 1.2, 0.0), (5.6, -1.2, 0.0)], 0.3, 24)
+    fins = [samples._capsule((0.0, 1.2, 0.0), (-1.0, 2.6, 0.0), 0.35, 24),
+            samples._capsule((-2.0, -0.8, 0.7), (-1.2, -1.3, 2.2), 0.3, 24),
+            samples._capsule((-2.0, -0.8, -0.7), (-1.2, -1.3, -2.2), 0.3, 24)]
+    tm = samples._to_trimesh([*body, tail, *fins], 24)
+    tm.apply_transform(trimesh.transformations.rotation_matrix(np.deg2rad(turn_deg), [0, 1, 0]))
+    tm.apply_scale(scale)
+    return _mesh_of(tm)
+
+
+def test_a_fish_bends_along_its_body_in_even_bones() -> None:
+    """With no template, the trunk (head to tail) is split evenly: no bone along it longer
+    than FLEX_SEGMENT of the fish's length, none shorter than its thickness allows, and the
+    short fins are not split; the rig is the same turned about up and scaled."""
+    res = run_pipeline(_fish_mesh(), PipelineOptions(physics_preview=False))
+    skel = res.skeleton
+    assert skel.classification == "other"
+    pos = np.asarray(skel.positions)
+    along = np.abs(pos[:, 1]) < 1.0
+    xs = np.sort(pos[along, 0])
+    assert xs[0] < -3.0 and xs[-1] > 3.0
+    assert np.diff(xs).max() <= skeleton.FLEX_SEGMENT * 11.2 * 1.15
+    assert 6 <= len(xs) <= 14
+    assert len(pos) - len(xs) <= 6  # each fin keeps at most its bend joints
+    again = run_pipeline(_fish_mesh(50.0, 3.0), PipelineOptions(physics_preview=False)).skeleton
+    assert len(again.names) == len(skel.names)
+    turn = Rotation.from_euler("y", 50, degrees=True).as_matrix()
+    back = np.asarray(again.positions) @ turn / 3.0  # undo: rows are turned points
+    gap = np.linalg.norm(back[:, None] - pos[None], axis=2).min(axis=1)
+    assert gap.max() < 0.05 * 11.2
+
+
+def test_like_arms_of_a_many_armed_shape_get_like_chains() -> None:
+    """The trunk is every path nearly as long as the longest, so an octopus's eight equal
+    arms are all split alike, not just the two that happen to make its longest path."""
+    skel = run_pipeline(samples.to_mesh(samples.make("octopus")),
+                        PipelineOptions(physics_preview=False)).skeleton
+    per_arm: dict[str, int] = {}
+    for name in skel.names:
+        if name.startswith("leg"):
+            arm = name.split("_")[0]
+            per_arm[arm] = per_arm.get(arm, 0) + 1
+    assert len(per_arm) == 8 and len(set(per_arm.values())) == 1
+    assert next(iter(per_arm.values())) >= 3
