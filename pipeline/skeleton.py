@@ -390,11 +390,12 @@ def _place_joints(curve: CurveSkeleton, angle: float, *, flexible: bool = False)
     ``flexible`` (a body plan with no template: fish, snakes, whales) also splits the trunk's
     bones (the longest path through the axis tree) that are longer than :data:`FLEX_SEGMENT`
     of the axis's extent along its principal direction, and than the trunk is thick, evenly:
-    a long straight body and tail still bend along their length."""
+    a long straight body and tail still bend along their length. A lone chain (a tube, a
+    stalk) is a limb, not a trunk: it keeps its bend and middle joints only."""
     degree = np.bincount(curve.branch_nodes.ravel(), minlength=len(curve.nodes))
     positions: list[F64] = []
     node_joint: dict[int, int] = {}
-    trunk = _trunk_branches(curve) if flexible else set()
+    trunk = _trunk_branches(curve) if flexible and len(curve.branches) > 1 else set()
     scale = _principal_extent(np.vstack([np.asarray(b, np.float64) for b in curve.branches]))
 
     def joint_of_node(n: int) -> int:

@@ -220,23 +220,19 @@ def _mesh_of(tm: trimesh.Trimesh) -> Mesh:
 def test_flat_ended_cylinder_is_a_straight_chain_with_its_joint_in_the_middle() -> None:
     """A straight, flat-capped, upright cylinder (radius 1, length 9): the outline's square
     corners must not pull the tips off the axis or read as bends, and with no narrowing the
-    middle joint is at the middle. Nothing about it fits a template, so it is a flexible
-    chain: its bones split evenly, none longer than FLEX_SEGMENT of its length. It stands,
-    so it is rooted at its base; by default its top tip is not written."""
+    middle joint is at the middle. It stands, so it is rooted at its base; by default its
+    top tip is not written."""
     res = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions(end_joints=True))
     pos = res.skeleton.positions
     off_axis = np.linalg.norm(pos[:, [0, 2]], axis=1)
     assert off_axis.max() < 0.15
     heights = np.sort(pos[:, 1])
-    assert len(pos) % 2 == 1 and len(pos) >= 5
-    assert abs(heights[len(pos) // 2]) < 0.45
-    assert heights[0] < -4.0 and heights[-1] > 4.0
-    gaps = np.diff(heights)
-    assert gaps.max() <= skeleton.FLEX_SEGMENT * 9.0 * 1.05 and gaps.min() > 0.6 * gaps.max()
+    assert len(pos) == 3
+    assert abs(heights[1]) < 0.45
+    assert heights[0] < -4.0 and heights[2] > 4.0
     assert pos[res.skeleton.root, 1] == heights[0]
-    assert list(res.skeleton.parents[1:]) == list(range(len(pos) - 1))  # one chain up
     short = run_pipeline(_cylinder_mesh(1.0, 9.0), PipelineOptions()).skeleton
-    np.testing.assert_allclose(short.positions, pos[:-1])
+    np.testing.assert_allclose(short.positions, pos[:2])
 
 
 def test_an_end_joint_past_a_limbs_cap_moves_in_to_the_cap_not_the_limbs_middle() -> None:
