@@ -259,13 +259,11 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
         paths.append(("tail", tp))
     for where, pair, base in (("front", front_pair, "chest"), ("hind", hind_pair, "pelvis")):
         base_node = front_end if where == "front" else hind_end
-        for foot in sorted(pair, key=lambda f: -float((curve.nodes[f] - centre) @ left)):
-            side = "left" if (curve.nodes[foot] - centre) @ left > 0 else "right"
-            leg = f"{where}_{side}"
-            if f"{leg}_upper" in pos:  # both feet on one side: name the second the other
-                leg = f"{where}_{'right' if side == 'left' else 'left'}"
-            lp = limb_path(g, curve, base_node, foot)
-            for k, p in _place_leg(lp, up, ground, pos[base], left).items():
+        paths_of = [limb_path(g, curve, base_node, foot) for foot in pair]
+        placed = [_place_leg(lp, up, ground, pos[base], left) for lp in paths_of]
+        for leg, joints, lp in sorted(zip(_sides(where, placed, centre, left), placed, paths_of,
+                                          strict=True), key=lambda t: t[0]):
+            for k, p in joints.items():
                 pos[f"{leg}_{k}"] = p
             parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
                            f"{leg}_foot": f"{leg}_lower", f"{leg}_toe": f"{leg}_foot"})
@@ -290,6 +288,18 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
                   "left_axis": left},
         standard=tuple(bones), ends=ENDS, kind="quadruped",
     )
+
+
+def _sides(where: str, legs: list[dict[str, F64]], centre: F64, left: F64) -> list[str]:
+    """Names of a pair's placed legs, in order: of two, the one whose knee and foot stand
+    further along ``left`` is the left leg, whichever side of the body line both stand (a
+    forward a little off the body's turns a pair to one side); a lone leg by its side."""
+    offset = [float((0.5 * (leg["lower"] + leg["foot"]) - centre) @ left) for leg in legs]
+    if len(legs) == 2:
+        first = "left" if offset[0] >= offset[1] else "right"
+        other = "right" if first == "left" else "left"
+        return [f"{where}_{first}", f"{where}_{other}"]
+    return [f"{where}_{'left' if o > 0 else 'right'}" for o in offset]
 
 
 def _centre_body(pos: dict[str, F64], left: F64) -> None:

@@ -14,7 +14,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from autoragdoll.pipeline import samples
+from autoragdoll.pipeline import quadruped_template, samples
 from autoragdoll.pipeline.biped_template import REQUIRED
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
@@ -615,3 +615,21 @@ def test_feet_outweigh_gltfs_front_in_a_turned_figure() -> None:
     figure = _blocky(bun=False, feet=0.36)
     figure.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [0.0, 1.0, 0.0]))
     assert _facing(figure, "glb") < -0.9
+
+
+def test_a_leg_pair_off_the_body_line_is_named_by_its_own_order() -> None:
+    """A forward estimate a little off the body's puts both front feet on one side of the
+    body line: the leg standing further along the animal's left is still the left one, and
+    the other the right (never two lefts, never swapped)."""
+    left = np.array([0.0, 0.0, -1.0])
+    centre = np.zeros(3)
+
+    def leg(z: float) -> dict[str, np.ndarray]:
+        return {k: np.array([1.0, h, z]) for k, h in (("upper", 1.0), ("lower", 0.5),
+                                                      ("foot", 0.1), ("toe", 0.0))}
+
+    for a, b in ((0.3, 0.6), (-0.6, -0.3), (-0.2, 0.2)):  # both right, both left, astride
+        names = quadruped_template._sides("front", [leg(a), leg(b)], centre, left)
+        assert names == ["front_left", "front_right"]  # a is further along left (-z)
+        assert quadruped_template._sides("front", [leg(b), leg(a)], centre, left) == names[::-1]
+    assert quadruped_template._sides("hind", [leg(-0.4)], centre, left) == ["hind_left"]
