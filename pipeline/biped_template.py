@@ -633,7 +633,9 @@ def _place_arm(arm: LimbPath, chest: F64, neck: F64, half_width: float, up: F64,
             s_wrist = float(arc[win[k]])
     wrist = limb.at(s_wrist)
     elbow = middle(limb, 0.0, s_wrist, ELBOW_SHARE)
-    shoulder = chest + SHOULDER_SHARE * (upper - chest)
+    # the clavicle runs level from the spine out to the upper arm (Mixamo's and Ready
+    # Player Me's Shoulder joints stand at their upper arm's height)
+    shoulder = chest + SHOULDER_SHARE * horizontal(upper - chest, up) + float((upper - chest) @ up) * up
     out = {"Shoulder": shoulder, "UpperArm": upper, "LowerArm": elbow, "Hand": wrist,
            "HandEnd": limb.points[-1]}
     w = int(np.argmin(np.linalg.norm(arm.points - wrist, axis=1)))
@@ -750,6 +752,50 @@ def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts:
 # ----------------------------------------------------------------------------- assembly
 
 
+def _torso(points: F64, thighs: float, up: F64) -> dict[str, F64]:
+    """Hips, spine, chest and the clavicles' base on the spine's axis ``points`` (n, 3, from
+    its bottom up to the neck, its last point), at their shares of the way up from the
+    thighs' height to the neck, and the neck. The pelvis joint sits between the legs'
+    roots, never below them, under the spine's first point at that height (its points below
+    may lie between legs under a coat)."""
+    h = points @ up
+    torso = max(float(h[-1]) - thighs, 0.0)
+    level = max(thighs + HIPS_RISE * torso, float(h[0]))
+    above = np.flatnonzero(h >= level - 1e-12)
+    k = int(above[0]) if len(above) else len(points) - 1
+    pos = {"hips": points[k] + (level - float(h[k])) * up}
+    for bone, share in (("spine", SPINE_RISE), ("chest", CHEST_RISE), ("clavicle", CLAVICLE_RISE)):
+        pos[bone] = _point_at_height(points[k:], thighs + share * torso, up)
+    pos["neck"] = np.asarray(points[-1], np.float64)
+    return pos
+
+
+def _point_at_height(points: F64, height: float, up: F64) -> F64:
+    """Where the polyline ``points`` (n, 3) first reaches ``height``, interpolated between
+    two points; its first point when it starts there, its last when it never does."""
+    h = points @ up
+    above = np.flatnonzero(h >= height)
+    if len(above) == 0:
+        return np.asarray(points[-1], np.float64)
+    i = int(above[0])
+    if i == 0:
+        return np.asarray(points[0], np.float64)
+    t = (height - float(h[i - 1])) / max(float(h[i] - h[i - 1]), 1e-12)
+    return np.asarray(points[i - 1] + t * (points[i] - points[i - 1]), np.float64)
+
+
+def _lowered_neck(pos: dict[str, F64], arms: list[LimbPath], up: F64) -> float | None:
+    """The height of the neck joint (the base of the neck) when it lies below the spine's
+    top: the top of the shoulders (the upper arms' height plus their radius), where the
+    spine's axis runs on above them into the head, but never below the shoulder joints or
+    the chest; None when the spine's top is already there."""
+    arm_r = float(np.mean([_thigh_radius(a.after_root()) for a in arms]))
+    top = float(np.mean([pos[f"{s}UpperArm"] @ up for s in ("left", "right")])) + arm_r
+    floor = max(float(pos["chest"] @ up), float(np.mean([pos[f"{s}Shoulder"] @ up
+                                                          for s in ("left", "right")])))
+    return top if floor < top < float(pos["neck"] @ up) else None
+
+
 def _first_at_height(path: LimbPath, height: float, up: F64) -> int:
     """Index of the first point of ``path`` at or above ``height`` (its last when none);
     0 when it starts there."""
@@ -762,24 +808,13 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
               ground: float, verts: F64, evidence: dict[str, Any],
               junctions: frozenset[int] = frozenset()) -> Template:
     """Template joints in parent-first order, with the branches each limb claims."""
-    pos: dict[str, F64] = {}
-    length = float(spine.arc[-1])
     thighs = float(np.mean([lg.thigh @ up for lg in placed]))
-    # the pelvis joint sits between the legs' roots, never below them, under the spine's
-    # first point at that height (its points below may lie between legs under a coat)
-    torso = max(float(spine.points[-1] @ up) - thighs, 0.0)
-    level = max(thighs + HIPS_RISE * torso, float(spine.points[0] @ up))
-    k = _first_at_height(spine, level, up)
-    start = float(spine.arc[k])
-    pos["hips"] = spine.points[k] + (level - float(spine.points[k] @ up)) * up
-    for bone, share in (("spine", SPINE_RISE), ("chest", CHEST_RISE), ("clavicle", CLAVICLE_RISE)):
-        along = (share - HIPS_RISE) / (1.0 - HIPS_RISE)
-        pos[bone] = spine.at(start + along * (length - start))
+    pos = _torso(spine.points, thighs, up)
     clavicle = pos.pop("clavicle")
-    pos["neck"] = spine.points[-1]
     rise = float((head.points[-1] - pos["neck"]) @ up)  # the head stands on the neck: a
     pos["head"] = pos["neck"] + HEAD_SHARE * rise * up  # boxy head's leaf may be a corner
     pos["headEnd"] = pos["neck"] + rise * up
+    length = float(spine.arc[-1])
     half_width = float(np.max(spine.radius[(spine.arc >= TORSO_WIDTH[0] * length)
                                               & (spine.arc <= TORSO_WIDTH[1] * length)]))
     for side, arm in zip(("left", "right"), arms, strict=True):
@@ -788,6 +823,18 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
             pos[side + bone] = p
         if side + "MiddleProximal" not in pos:  # the silhouette showed no finger apart
             pos.update(_mesh_fingers(mesh, pos, side, forward))
+    neck_h = _lowered_neck(pos, arms, up)
+    if neck_h is not None:  # the torso's joints keep their shares of the way up to the neck
+        i = int(np.flatnonzero(spine.points @ up >= neck_h)[0])
+        neck = _point_at_height(spine.points, neck_h, up)
+        pos.update({b: p for b, p in _torso(np.vstack([spine.points[:i], neck]), thighs,
+                                            up).items() if b != "clavicle"})
+        # the head joint (the skull's base) where the spine's axis meets the head, or
+        # above it (a boxy head's leaf may be a corner) at HEAD_SHARE of the way up from the
+        # neck to the head's top when that is higher
+        top = spine.points[-1]
+        lift = neck_h + HEAD_SHARE * float((head.points[-1] - neck) @ up) - float(top @ up)
+        pos["head"] = top + max(lift, 0.0) * up
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     for side, lg in zip(("left", "right"), placed, strict=True):
         pos[side + "UpperLeg"] = lg.thigh

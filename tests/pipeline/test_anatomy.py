@@ -633,3 +633,38 @@ def test_a_leg_pair_off_the_body_line_is_named_by_its_own_order() -> None:
         assert names == ["front_left", "front_right"]  # a is further along left (-z)
         assert quadruped_template._sides("front", [leg(b), leg(a)], centre, left) == names[::-1]
     assert quadruped_template._sides("hind", [leg(-0.4)], centre, left) == ["hind_left"]
+
+
+def _long_necked_humanoid() -> Mesh:
+    """The sample humanoid with its head raised on a neck 0.45 m long (shoulders' top at
+    1.47 m, the head's centre at 1.86 m)."""
+    base = samples.make("humanoid")
+    n, j = 24, base.joints
+    parts = [
+        samples._blob([(-0.11, 0.98, 0.0), (0.11, 0.98, 0.0), (-0.14, 1.38, 0.0),
+                       (0.14, 1.38, 0.0)], 0.11, n),
+        samples._capsule(j["chest"], (0.0, 1.75, 0.0), 0.05, n),
+        samples.manifold3d.Manifold.sphere(0.11, n).translate((0.0, 1.86, 0.0)),
+    ]
+    for s in ("_l", "_r"):
+        for a, b, r in (("shoulder", "elbow", 0.05), ("elbow", "wrist", 0.042),
+                        ("wrist", "hand", 0.035), ("hip", "knee", 0.075),
+                        ("knee", "ankle", 0.058), ("ankle", "toe", 0.045)):
+            parts.append(samples._capsule(j[a + s], j[b + s], r, n))
+    sample = samples.Sample(samples._to_trimesh(parts, n), j, base.parents, "humanoid")
+    return samples.to_mesh(sample)
+
+
+def test_a_long_neck_gets_its_neck_joint_at_the_shoulders_and_its_head_above() -> None:
+    """The neck joint is the neck's base, at the top of the shoulders, not where the spine's
+    axis meets the head far above; the head joint stands on the neck, and the torso's joints
+    keep their shares of the way up to the neck."""
+    res = run_pipeline(_long_necked_humanoid(), PipelineOptions())
+    skel = res.skeleton
+    assert skel.classification == "biped"
+    neck, head = _joint(res, "neck"), _joint(res, "head")
+    assert abs(float(neck[1]) - 1.47) < 0.05, neck
+    assert 1.6 < float(head[1]) < 1.86, head
+    shares = torso_shares(skel)
+    for bone, want in (("hips", 0.1), ("spine", 0.3), ("chest", 0.5)):
+        assert abs(shares[bone] - want) < 0.05, shares
