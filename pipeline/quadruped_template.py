@@ -13,9 +13,10 @@ points from the pelvis to the chest; the animal's left is ``up x forward``.
 Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
 ``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail``, ``tail_mid``, and for each
 leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
-or shoulder), ``<leg>_lower`` (knee, hock or elbow), ``<leg>_foot`` (fetlock, ankle or wrist)
-and ``<leg>_toe`` (where the hoof or paw meets the ground: the leg's tip, kept as a joint, as
-quadruped rigs keep it for foot contact and IK). Tips, not in the map (written only with the
+or shoulder), ``<leg>_lower`` (elbow or stifle, where the leg leaves the body's underside),
+``<leg>_hock`` (carpus or hock), ``<leg>_foot`` (fetlock, ankle or wrist) and ``<leg>_toe``
+(where the hoof or paw meets the ground: the leg's tip, kept as a joint, as quadruped rigs
+keep it for foot contact and IK). Tips, not in the map (written only with the
 end_joints option): ``head_end`` and ``tail_end``.
 """
 
@@ -53,6 +54,10 @@ UPPER_DEPTH = 0.3  # upper joints this many body radii below the body joint they
 THIGH_SHARE = 0.5  # the leg's place along the body is measured above this share of its height
 LEG_SIDE_SHARE = 0.6  # the leg's lateral line is measured below this share of its hip height
 LEGS = ("front_left", "front_right", "hind_left", "hind_right")
+LEG_JOINTS = ("upper", "lower", "hock", "foot", "toe")  # each leg's joints, body -> ground
+# The lower joint (elbow or stifle) where the leg leaves the body's underside, kept within
+# these shares of the way from the foot joint up to the upper one.
+LOWER_RANGE = (0.4, 0.9)
 ENDS = frozenset({"head_end", "tail_end"})
 
 
@@ -260,14 +265,15 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
     for where, pair, base in (("front", front_pair, "chest"), ("hind", hind_pair, "pelvis")):
         base_node = front_end if where == "front" else hind_end
         paths_of = [limb_path(g, curve, base_node, foot) for foot in pair]
-        placed = [_place_leg(lp, up, ground, pos[base], left) for lp in paths_of]
+        placed = [_place_leg(lp, up, ground, pos[base], left, back.radius) for lp in paths_of]
         for leg, joints, lp in sorted(zip(_sides(where, placed, centre, left), placed, paths_of,
                                           strict=True), key=lambda t: t[0]):
             for k, p in joints.items():
                 pos[f"{leg}_{k}"] = p
             parent.update({f"{leg}_upper": base, f"{leg}_lower": f"{leg}_upper",
-                           f"{leg}_foot": f"{leg}_lower", f"{leg}_toe": f"{leg}_foot"})
-            chains[leg] = [base, f"{leg}_upper", f"{leg}_lower", f"{leg}_foot", f"{leg}_toe"]
+                           f"{leg}_hock": f"{leg}_lower", f"{leg}_foot": f"{leg}_hock",
+                           f"{leg}_toe": f"{leg}_foot"})
+            chains[leg] = [base] + [f"{leg}_{k}" for k in LEG_JOINTS]
             paths.append((leg, lp))
     _centre_body(pos, left)
     bones = list(pos)
@@ -367,11 +373,15 @@ def _root_arc(path: LimbPath, limit: float) -> float:
     return min(float(path.arc[out[0]]) if len(out) else 0.0, limit)
 
 
-def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64) -> dict[str, F64]:
-    """Upper (hip or shoulder), lower, foot and toe (the tip) joints of a leg path running
-    body -> foot. The upper joint is the leg's root inside the body: ``UPPER_DEPTH`` body
-    radii (the axis radius where the leg joins) below the body joint it hangs from (never
-    below where the leg leaves the body), on the leg's own line: the median lateral offset
+def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64,
+               body_r: float) -> dict[str, F64]:
+    """Upper (hip or shoulder), lower, hock, foot and toe (the tip) joints of a leg path
+    running body -> foot. The lower joint is where the leg leaves the body: at the body's
+    underside (``body_r``, the body axis's radius, under the body joint) or where the path
+    leaves its junction, whichever is lower, kept within ``LOWER_RANGE``; the hock is the
+    middle joint from there to the foot. The upper joint is the leg's root inside the body:
+    ``UPPER_DEPTH`` body radii (the axis radius where the leg joins) below the body joint it
+    hangs from (never below where the leg leaves the body), on the leg's own line: the median lateral offset
     of its lower part (so that two legs seen one behind the other get one each) and the
     median offset along the body of its upper part (the junction can sit off the leg)."""
     limb = leg.after_root()
@@ -390,10 +400,22 @@ def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64) -> d
     upper = upper + (lateral - float((upper - base) @ left)) * left
     upper = upper + (along - float((upper - base) @ ahead)) * ahead
     upper_h = float(upper @ up)
-    s0 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - start, axis=1)))])
-    foot = point_at_height(limb, ground + FOOT_SHARE * (upper_h - ground), up)
-    s1 = float(limb.arc[int(np.argmin(np.linalg.norm(limb.points - foot, axis=1)))])
-    lower = middle(limb, s0, s1, KNEE_SHARE) if s1 > s0 else limb.at(0.5 * float(limb.arc[-1]))
+    s0 = _arc_near(limb, start)
+    foot_h = ground + FOOT_SHARE * (upper_h - ground)
+    foot = point_at_height(limb, foot_h, up)
+    s1 = _arc_near(limb, foot)
+    lo, hi = (foot_h + k * (upper_h - foot_h) for k in LOWER_RANGE)
+    lower = point_at_height(limb, float(np.clip(min(base_h - body_r, start_h), lo, hi)), up)
+    sl = _arc_near(limb, lower)
+    if not s0 <= sl < s1:  # a leg that climbs back up: no underside to find on it
+        sl = s0 + LOWER_RANGE[0] * (s1 - s0)
+        lower = limb.at(sl)
+    hock = middle(limb, sl, s1, KNEE_SHARE) if s1 > sl else limb.at(0.5 * float(limb.arc[-1]))
     toe = limb.points[-1]
     toe = toe + float((foot - toe) @ left) * left  # a hidden leg's tip node is its twin's
-    return {"upper": upper, "lower": lower, "foot": foot, "toe": toe}
+    return {"upper": upper, "lower": lower, "hock": hock, "foot": foot, "toe": toe}
+
+
+def _arc_near(path: LimbPath, p: F64) -> float:
+    """Arc length of the path point nearest ``p``."""
+    return float(path.arc[int(np.argmin(np.linalg.norm(path.points - p, axis=1)))])

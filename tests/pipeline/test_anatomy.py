@@ -303,14 +303,16 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
     q = skel.quadruped
     legs = ("front_left", "front_right", "hind_left", "hind_right")
     assert {"pelvis", "spine", "chest", "neck", "head", "tail"} <= set(q)
-    assert {f"{leg}_{part}" for leg in legs for part in ("upper", "lower", "foot", "toe")} <= set(q)
+    assert ({f"{leg}_{part}" for leg in legs for part in ("upper", "lower", "hock", "foot", "toe")}
+            <= set(q))
     assert skel.forward is not None and skel.forward @ np.array([1.0, 0.0, 0.0]) > 0.95
     pos = {role: skel.positions[skel.names.index(name)] for role, name in q.items()}
     for side in ("left", "right"):
         assert pos[f"front_{side}_foot"][0] > pos[f"hind_{side}_foot"][0] + 0.3
     for where in ("front", "hind"):
         assert pos[f"{where}_left_foot"][2] < 0 < pos[f"{where}_right_foot"][2]
-        assert pos[f"{where}_left_upper"][1] > pos[f"{where}_left_lower"][1] > pos[f"{where}_left_foot"][1]
+        heights = [pos[f"{where}_left_{k}"][1] for k in ("upper", "lower", "hock", "foot")]
+        assert heights == sorted(heights, reverse=True) and len(set(heights)) == 4
         for side in ("left", "right"):  # the toe: where the leg meets the ground, under its foot
             toe, foot = pos[f"{where}_{side}_toe"], pos[f"{where}_{side}_foot"]
             assert toe[1] < min(foot[1] - 0.05, 0.1) and np.linalg.norm((toe - foot)[[0, 2]]) < 0.05
