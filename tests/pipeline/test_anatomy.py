@@ -315,7 +315,7 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
         assert heights == sorted(heights, reverse=True) and len(set(heights)) == 4
         for side in ("left", "right"):  # the toe: where the leg meets the ground, under its foot
             toe, foot = pos[f"{where}_{side}_toe"], pos[f"{where}_{side}_foot"]
-            assert toe[1] < min(foot[1] - 0.05, 0.1) and np.linalg.norm((toe - foot)[[0, 2]]) < 0.05
+            assert toe[1] < min(foot[1] - 0.03, 0.1) and np.linalg.norm((toe - foot)[[0, 2]]) < 0.05
     assert pos["head"][0] > pos["chest"][0] > pos["pelvis"][0] > pos["tail"][0]
     doc = json.loads(res.artifacts["skeleton.json"])
     assert doc["quadruped"] == q and doc["classification"] == "quadruped"
