@@ -11,8 +11,9 @@ the two ends swap. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
 
 Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
-``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail``, ``tail_mid``, and for each
-leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
+``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail`` (the tail's root), ``tail_1``,
+``tail_mid`` and ``tail_3`` (a quarter, half and three quarters of the way to its tip), and
+for each leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
 or shoulder), ``<leg>_lower`` (elbow or stifle, where the leg leaves the body's underside),
 ``<leg>_hock`` (carpus or hock), ``<leg>_foot`` (fetlock, ankle or wrist) and ``<leg>_toe``
 (where the hoof or paw meets the ground: the leg's tip, kept as a joint, as quadruped rigs
@@ -43,9 +44,12 @@ from autoragdoll.pipeline.geometry import row_norms
 from autoragdoll.pipeline.results import F64, CurveSkeleton, Mesh
 
 NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
-# The tail joint at the tail's root (where its path leaves the body's radius around the
-# pelvis; at most this share of the path), tail_mid halfway from there to the tip.
-TAIL_SHARES = (0.3, 0.5)
+# The tail joint at the tail's root: where its path leaves the body's radius around the
+# pelvis, at most this share of the path.
+TAIL_ROOT_SHARE = 0.3
+# The tail's joints after its root, at these shares of the way from the root to the tip
+# (rigs run 4-8 joints to the tip).
+TAIL_NAMES, TAIL_JOINT_SHARES = ("tail_1", "tail_mid", "tail_3"), (0.25, 0.5, 0.75)
 MIN_TAIL = 0.1  # a tail reaches at least this share of the height
 THICKER = 1.2  # a "tail" this many times the head's median radius is the head (the facing flips)
 FOOT_SHARE = 0.13  # the foot joint at this share of the hip's height above the ground (rigs: 7-8% H)
@@ -256,11 +260,13 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
     if tail is not None:
         tp = limb_path(g, curve, hind_end, tail)
         tl = float(tp.arc[-1])
-        s0 = _root_arc(tp, TAIL_SHARES[0] * tl)
-        pos.update(tail=back.middle(tp.at(s0)), tail_mid=tp.at(s0 + TAIL_SHARES[1] * (tl - s0)),
-                   tail_end=tp.points[-1])
-        parent.update(tail="pelvis", tail_mid="tail", tail_end="tail_mid")
-        chains["tail"] = ["pelvis", "tail", "tail_mid", "tail_end"]
+        s0 = _root_arc(tp, TAIL_ROOT_SHARE * tl)
+        pos["tail"] = back.middle(tp.at(s0))
+        pos.update({n: tp.at(s0 + k * (tl - s0))
+                    for n, k in zip(TAIL_NAMES, TAIL_JOINT_SHARES, strict=True)})
+        pos["tail_end"] = tp.points[-1]
+        chains["tail"] = ["pelvis", "tail", *TAIL_NAMES, "tail_end"]
+        parent.update(dict(itertools.pairwise(chains["tail"][::-1])))
         paths.append(("tail", tp))
     for where, pair, base in (("front", front_pair, "chest"), ("hind", hind_pair, "pelvis")):
         base_node = front_end if where == "front" else hind_end
@@ -410,6 +416,7 @@ def _place_leg(leg: LimbPath, up: F64, ground: float, base: F64, left: F64,
     if not s0 <= sl < s1:  # a leg that climbs back up: no underside to find on it
         sl = s0 + LOWER_RANGE[0] * (s1 - s0)
         lower = limb.at(sl)
+    lower = lower + (lateral - float((lower - base) @ left)) * left  # off a junction's midline
     hock = middle(limb, sl, s1, KNEE_SHARE) if s1 > sl else limb.at(0.5 * float(limb.arc[-1]))
     toe = limb.points[-1]
     toe = toe + float((foot - toe) @ left) * left  # a hidden leg's tip node is its twin's

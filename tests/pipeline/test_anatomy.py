@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import io
+import itertools
 import json
 import xml.etree.ElementTree as ET
 from typing import Any
@@ -310,7 +311,8 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
     for side in ("left", "right"):
         assert pos[f"front_{side}_foot"][0] > pos[f"hind_{side}_foot"][0] + 0.3
     for where in ("front", "hind"):
-        assert pos[f"{where}_left_foot"][2] < 0 < pos[f"{where}_right_foot"][2]
+        for k in ("lower", "hock", "foot"):  # each leg's joints on its own side
+            assert pos[f"{where}_left_{k}"][2] < -0.1 and pos[f"{where}_right_{k}"][2] > 0.1
         heights = [pos[f"{where}_left_{k}"][1] for k in ("upper", "lower", "hock", "foot")]
         assert heights == sorted(heights, reverse=True) and len(set(heights)) == 4
         for side in ("left", "right"):  # the toe: where the leg meets the ground, under its foot
@@ -435,6 +437,34 @@ def test_quadruped_tail_joint_sits_at_the_tails_root() -> None:
     tip = skel.positions[skel.names.index("tail_end")]
     assert pos["tail"][0] < pos["pelvis"][0] - 0.1
     assert tip[0] < pos["tail_mid"][0] < pos["tail"][0]
+
+
+def _long_tailed() -> samples.Sample:
+    """The sample quadruped with a tail 0.75 m long (0.55 of its height) sweeping down."""
+    import manifold3d
+
+    base = samples.quadruped()
+    j = dict(base.joints, tail=(-1.15, 0.7, 0.0), tail_tip=(-1.35, 0.35, 0.0))
+    m = base.mesh
+    body = manifold3d.Manifold(manifold3d.Mesh(np.asarray(m.vertices, np.float32),
+                                               np.asarray(m.faces, np.uint32)))
+    parts = [body, samples._capsule(j["pelvis"], j["tail"], 0.045, 24),
+             samples._capsule(j["tail"], j["tail_tip"], 0.035, 24)]
+    return samples.Sample(samples._to_trimesh(parts, 24), j, base.parents, "quadruped")
+
+
+def test_a_long_tail_gets_joints_along_it_to_near_its_tip() -> None:
+    """A long tail gets joints at a quarter, half and three quarters of its length, in
+    order from its root towards the tip, evenly spaced, the last low on the tail's line."""
+    res = run_pipeline(samples.to_mesh(_long_tailed()), PipelineOptions(end_joints=True))
+    skel = res.skeleton
+    pos = {role: skel.positions[skel.names.index(name)] for role, name in skel.quadruped.items()}
+    tip = skel.positions[skel.names.index("tail_end")]
+    chain = [pos[k] for k in ("tail", "tail_1", "tail_mid", "tail_3")] + [tip]
+    gaps = [float(np.linalg.norm(b - a)) for a, b in itertools.pairwise(chain)]
+    assert all(g > 0.08 for g in gaps) and max(gaps[1:3]) < 1.6 * min(gaps[1:3])
+    assert [p[0] for p in chain] == sorted((p[0] for p in chain), reverse=True)
+    assert pos["tail_3"][1] < pos["tail_1"][1] and abs(pos["tail_3"][2]) < 0.03
 
 
 def test_a_biped_with_splayed_feet_is_still_a_biped() -> None:
