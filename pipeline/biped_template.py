@@ -67,6 +67,9 @@ PALM_FINGERS = 1.0  # the wrist at least this many (longest) finger lengths behi
 PHALANGES = (0.45, 0.75)  # intermediate and distal joints, shares of a finger from its root
 PALM = 0.45  # the knuckles this share of the way from the wrist to the longest finger's tip
 MIN_ARM = 0.12  # an arm reaches at least this share of the height from the chest
+# A limb whose tip rises above its root by more than this share of its reach (30 degrees)
+# is an arm only when its side has no other: T- and A-posed arms are level or lower.
+RAISED_RISE = 0.5
 HANGING_MIN = 0.34  # an arm whose upper part points down more than 20 degrees is held down
 ARM_PROBE = (0.1, 0.3)  # ...its upper part's line: through these shares of the arm
 SHOULDER_RISE = 0.3  # a held-down arm's upper arm at this share of the way chest -> neck
@@ -270,15 +273,22 @@ def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbP
             p = limb_path(g, curve, b, tip)
             if p.arc[-1] >= MIN_ARM * height:
                 cands.append((float(p.arc[-1]), p))
-    best: dict[bool, tuple[float, LimbPath]] = {}
+    best: dict[bool, tuple[bool, float, LimbPath]] = {}
     mid = spine.points[-1]
     for length, p in cands:
         side = bool((p.points[-1] - mid) @ lateral > 0)
-        if side not in best or length > best[side][0]:
-            best[side] = (length, p)
+        key = (not _raised(p, up), length)  # an ear or a crest stands up; arms rest lower
+        if side not in best or key > best[side][:2]:
+            best[side] = (*key, p)
     if len(best) < 2:
         return None
-    return [best[True][1], best[False][1]]
+    return [best[True][2], best[False][2]]
+
+
+def _raised(path: LimbPath, up: F64) -> bool:
+    """Whether a limb's tip stands above its root by more than ``RAISED_RISE`` of its reach."""
+    d = np.asarray(path.points[-1] - path.points[0], np.float64)
+    return float(d @ up) > RAISED_RISE * float(np.linalg.norm(d))
 
 
 def _reach(curve: CurveSkeleton, a: int, b: int) -> float:

@@ -467,6 +467,27 @@ def test_a_long_tail_gets_joints_along_it_to_near_its_tip() -> None:
     assert pos["tail_3"][1] < pos["tail_1"][1] and abs(pos["tail_3"][2]) < 0.03
 
 
+@pytest.mark.parametrize(("root", "tip"), [((0.07, 1.6), (0.2, 2.6)), ((0.07, 1.66), (0.15, 2.7))])
+def test_ears_longer_than_the_arms_are_not_arms(root: tuple[float, float],
+                                                tip: tuple[float, float]) -> None:
+    """Two ears a metre tall on the T-posed sample's head reach further from the neck than
+    its arms: the arms are still the level limbs, each hand out at its side, below the head
+    (one ear was taken for an arm)."""
+    import manifold3d
+
+    base = samples.humanoid()
+    m = base.mesh
+    body = manifold3d.Manifold(manifold3d.Mesh(np.asarray(m.vertices, np.float32),
+                                               np.asarray(m.faces, np.uint32)))
+    ears = [samples._capsule((s * root[0], root[1], 0.0), (s * tip[0], tip[1], 0.0), 0.04, 24)
+            for s in (-1.0, 1.0)]
+    mesh = samples._to_trimesh([body, *ears], 24)
+    res = run_pipeline(samples.to_mesh(samples.Sample(mesh, base.joints, base.parents, "humanoid")),
+                       PipelineOptions())
+    hands = [_joint(res, f"{side}Hand") for side in ("left", "right")]
+    assert all(h[1] < 1.5 and abs(h[0]) > 0.5 for h in hands) and hands[0][0] * hands[1][0] < 0
+
+
 def test_a_biped_with_splayed_feet_is_still_a_biped() -> None:
     """Feet turned out flat along the ground put the toe tips 1.2 m apart (0.66 of the
     height, wider than a biped's stance); the legs stand 0.24 m apart above the feet, so the
