@@ -47,15 +47,24 @@ UNREAL: dict[str, str] = {
 }
 
 
-def rename(role: str, standard: str, scheme: BoneNames) -> str:
-    """The name of the joint with template ``role`` (and standard name ``standard``)."""
+# A quadruped's back (pelvis, spine_1, spine, spine_3, chest) numbered in order from the
+# pelvis, as the humanoid standards number a spine.
+QUADRUPED_MIXAMO = {"spine_1": "Spine", "spine": "Spine1", "spine_3": "Spine2", "chest": "Spine3"}
+QUADRUPED_UNREAL = {"spine_1": "spine_01", "spine": "spine_02", "spine_3": "spine_03",
+                    "chest": "spine_04"}
+
+
+def rename(role: str, standard: str, scheme: BoneNames, quadruped: bool = False) -> str:
+    """The name of the joint with template ``role`` (and standard name ``standard``), on a
+    quadruped's template or a biped's."""
     if scheme == "standard":
         return standard
     if scheme == "vrm":
         return role
     if scheme == "mixamo":
-        return MIXAMO_PREFIX + MIXAMO.get(role, _camel(role))
-    return UNREAL.get(role, standard)
+        table = {**MIXAMO, **QUADRUPED_MIXAMO} if quadruped else MIXAMO
+        return MIXAMO_PREFIX + table.get(role, _camel(role))
+    return ({**UNREAL, **QUADRUPED_UNREAL} if quadruped else UNREAL).get(role, standard)
 
 
 def _camel(role: str) -> str:

@@ -11,7 +11,8 @@ the two ends swap. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
 
 Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
-``pelvis``, ``spine``, ``chest``, ``neck``, ``head``, ``tail`` (the tail's root), ``tail_1``,
+``pelvis``, ``spine_1``, ``spine``, ``spine_3`` (a quarter, half and three quarters of the way
+to the chest), ``chest``, ``neck``, ``head``, ``tail`` (the tail's root), ``tail_1``,
 ``tail_mid`` and ``tail_3`` (a quarter, half and three quarters of the way to its tip), and
 for each leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
 or shoulder), ``<leg>_lower`` (elbow or stifle, where the leg leaves the body's underside),
@@ -44,6 +45,9 @@ from autoragdoll.pipeline.geometry import row_norms
 from autoragdoll.pipeline.results import F64, CurveSkeleton, Mesh
 
 NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
+# The spine's joints between the pelvis and the chest, at these shares of the body's path
+# (animal rigs bend the back at three or more joints).
+SPINE_JOINTS = (("spine_1", 0.25), ("spine", 0.5), ("spine_3", 0.75))
 # The tail joint at the tail's root: where its path leaves the body's radius around the
 # pelvis, at most this share of the path.
 TAIL_ROOT_SHARE = 0.3
@@ -245,11 +249,15 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
     forward = unit(horizontal(body.points[-1] - body.points[0], up))
     left = unit(np.cross(up, forward))
     centre = body.at(0.5 * float(body.arc[-1]))
-    axis_pos = {"pelvis": body.points[0], "spine": centre, "chest": body.points[-1]}
+    bl = float(body.arc[-1])
+    axis_pos = {"pelvis": body.points[0],
+                **{name: body.at(k * bl) for name, k in SPINE_JOINTS},
+                "chest": body.points[-1]}
     back = _BackLine(mesh, up, float(np.median(body.radius)))
     pos: dict[str, F64] = {k: back.middle(p) for k, p in axis_pos.items()}
-    parent: dict[str, str | None] = {"pelvis": None, "spine": "pelvis", "chest": "spine"}
-    chains: dict[str, list[str]] = {"body": ["pelvis", "spine", "chest"]}
+    parent: dict[str, str | None] = {"pelvis": None, "spine_1": "pelvis", "spine": "spine_1",
+                                     "spine_3": "spine", "chest": "spine_3"}
+    chains: dict[str, list[str]] = {"body": ["pelvis", "spine_1", "spine", "spine_3", "chest"]}
     paths: list[tuple[str, LimbPath]] = [("body", body)]
     hp = limb_path(g, curve, front_end, head)
     hl = float(hp.arc[-1])
@@ -317,7 +325,8 @@ def _sides(where: str, legs: list[dict[str, F64]], centre: F64, left: F64) -> li
 def _centre_body(pos: dict[str, F64], left: F64) -> None:
     """Move the pelvis, spine and chest sideways onto the mid-plane between the legs: the
     pelvis midway between the hind legs' upper joints, the chest between the front legs',
-    the spine between both pairs (the axis's body path may run along one side's legs)."""
+    the spine joints between both pairs at their shares (the axis's body path may run along
+    one side's legs)."""
     mids = {}
     for where, joint in (("hind", "pelvis"), ("front", "chest")):
         uppers = [pos[f"{where}_{side}_upper"] for side in ("left", "right")
@@ -325,7 +334,8 @@ def _centre_body(pos: dict[str, F64], left: F64) -> None:
         if len(uppers) == 2:
             mids[joint] = 0.5 * float((uppers[0] + uppers[1]) @ left)
     if len(mids) == 2:
-        mids["spine"] = 0.5 * (mids["pelvis"] + mids["chest"])
+        for joint, k in SPINE_JOINTS:
+            mids[joint] = (1.0 - k) * mids["pelvis"] + k * mids["chest"]
     for joint, lateral in mids.items():
         pos[joint] = pos[joint] + (lateral - float(pos[joint] @ left)) * left
 

@@ -313,7 +313,8 @@ def _template_names(order: list[int], names: list[str], roles: dict[int, str],
     for i, j in enumerate(order):
         if j in roles:
             role = roles[j]
-            out[i] = bone_names.rename(role, standard[role], options.bone_names)
+            out[i] = bone_names.rename(role, standard[role], options.bone_names,
+                                       quadruped=tpl.kind == "quadruped")
     out = _unique(out)
     return out, {roles[j]: out[i] for i, j in enumerate(order) if j in roles and roles[j] not in ends}
 

@@ -319,6 +319,9 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
             toe, foot = pos[f"{where}_{side}_toe"], pos[f"{where}_{side}_foot"]
             assert toe[1] < min(foot[1] - 0.03, 0.1) and np.linalg.norm((toe - foot)[[0, 2]]) < 0.05
     assert pos["head"][0] > pos["chest"][0] > pos["pelvis"][0] > pos["tail"][0]
+    along = [pos[k][0] for k in ("pelvis", "spine_1", "spine", "spine_3", "chest")]
+    gaps = np.diff(along)  # the spine's joints evenly spaced from the pelvis to the chest
+    assert gaps.min() > 0 and gaps.max() < 1.5 * gaps.min()
     doc = json.loads(res.artifacts["skeleton.json"])
     assert doc["quadruped"] == q and doc["classification"] == "quadruped"
     assert "humanoid" not in doc
@@ -437,6 +440,22 @@ def test_quadruped_tail_joint_sits_at_the_tails_root() -> None:
     tip = skel.positions[skel.names.index("tail_end")]
     assert pos["tail"][0] < pos["pelvis"][0] - 0.1
     assert tip[0] < pos["tail_mid"][0] < pos["tail"][0]
+
+
+@pytest.mark.parametrize(("scheme", "back"), [
+    ("mixamo", ["mixamorig:Pelvis", "mixamorig:Spine", "mixamorig:Spine1", "mixamorig:Spine2",
+                "mixamorig:Spine3"]),
+    ("unreal", ["pelvis", "spine_01", "spine_02", "spine_03", "spine_04"]),
+])
+def test_a_quadrupeds_back_is_numbered_from_the_pelvis(scheme: str, back: list[str]) -> None:
+    """Under Mixamo's and Unreal's names the quadruped's back runs pelvis, then the spine's
+    joints numbered in order to the chest, each the parent of the next; names are unique."""
+    skel = _run("quadruped", bone_names=scheme).skeleton
+    q = skel.quadruped
+    assert [q[r] for r in ("pelvis", "spine_1", "spine", "spine_3", "chest")] == back
+    idx = [skel.names.index(n) for n in back]
+    assert [int(skel.parents[i]) for i in idx[1:]] == idx[:-1]
+    assert len(set(skel.names)) == len(skel.names)
 
 
 def _long_tailed() -> samples.Sample:
