@@ -47,11 +47,11 @@ UNREAL: dict[str, str] = {
 }
 
 
-# A quadruped's back (pelvis, spine_1, spine, spine_3, chest) numbered in order from the
-# pelvis, as the humanoid standards number a spine.
+# A quadruped's back (pelvis, spine_1, spine, spine_3, chest) and neck (neck, neck_2)
+# numbered in order from the pelvis, as the humanoid standards number a spine.
 QUADRUPED_MIXAMO = {"spine_1": "Spine", "spine": "Spine1", "spine_3": "Spine2", "chest": "Spine3"}
 QUADRUPED_UNREAL = {"spine_1": "spine_01", "spine": "spine_02", "spine_3": "spine_03",
-                    "chest": "spine_04"}
+                    "chest": "spine_04", "neck_2": "neck_02"}
 
 
 def rename(role: str, standard: str, scheme: BoneNames, quadruped: bool = False) -> str:

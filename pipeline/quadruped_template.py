@@ -11,12 +11,13 @@ the two ends swap. Forward
 points from the pelvis to the chest; the animal's left is ``up x forward``.
 
 Roles (the "standard" joint names, and the keys of skeleton.json's ``quadruped`` map):
-``pelvis``, ``spine_1``, ``spine``, ``spine_3`` (a quarter, half and three quarters of the way
-to the chest), ``chest``, ``neck``, ``head``, ``tail`` (the tail's root), ``tail_1``,
-``tail_mid`` and ``tail_3`` (a quarter, half and three quarters of the way to its tip), and
-for each leg in ``front_left``, ``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip
-or shoulder), ``<leg>_lower`` (elbow or stifle, where the leg leaves the body's underside),
-``<leg>_hock`` (carpus or hock), ``<leg>_foot`` (fetlock, ankle or wrist) and ``<leg>_toe``
+``pelvis``, ``spine_1``, ``spine``, ``spine_3`` (a quarter, half and three quarters of the
+way to the chest), ``chest``, ``neck``, ``neck_2`` (halfway from the neck to the head),
+``head``, ``tail`` (the tail's root), ``tail_1``, ``tail_mid`` and ``tail_3`` (a quarter,
+half and three quarters of the way to its tip), and for each leg in ``front_left``,
+``front_right``, ``hind_left``, ``hind_right``: ``<leg>_upper`` (hip or shoulder),
+``<leg>_lower`` (elbow or stifle, where the leg leaves the body's underside), ``<leg>_hock``
+(carpus or hock), ``<leg>_foot`` (fetlock, ankle or wrist) and ``<leg>_toe``
 (where the hoof or paw meets the ground: the leg's tip, kept as a joint, as quadruped rigs
 keep it for foot contact and IK). Tips, not in the map (written only with the
 end_joints option): ``head_end`` and ``tail_end``.
@@ -45,6 +46,7 @@ from autoragdoll.pipeline.geometry import row_norms
 from autoragdoll.pipeline.results import F64, CurveSkeleton, Mesh
 
 NECK_SHARE, HEAD_SHARE = 0.3, 0.65  # along the chest -> head tip path
+NECK_2_SHARE = 0.5 * (NECK_SHARE + HEAD_SHARE)  # a second neck joint halfway to the head
 # The spine's joints between the pelvis and the chest, at these shares of the body's path
 # (animal rigs bend the back at three or more joints).
 SPINE_JOINTS = (("spine_1", 0.25), ("spine", 0.5), ("spine_3", 0.75))
@@ -261,9 +263,10 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
     paths: list[tuple[str, LimbPath]] = [("body", body)]
     hp = limb_path(g, curve, front_end, head)
     hl = float(hp.arc[-1])
-    pos.update(neck=hp.at(NECK_SHARE * hl), head=hp.at(HEAD_SHARE * hl), head_end=hp.points[-1])
-    parent.update(neck="chest", head="neck", head_end="head")
-    chains["head"] = ["chest", "neck", "head", "head_end"]
+    pos.update(neck=hp.at(NECK_SHARE * hl), neck_2=hp.at(NECK_2_SHARE * hl),
+               head=hp.at(HEAD_SHARE * hl), head_end=hp.points[-1])
+    parent.update(neck="chest", neck_2="neck", head="neck_2", head_end="head")
+    chains["head"] = ["chest", "neck", "neck_2", "head", "head_end"]
     paths.append(("head", hp))
     if tail is not None:
         tp = limb_path(g, curve, hind_end, tail)

@@ -322,6 +322,9 @@ def test_quadruped_template_roles_facing_and_sides() -> None:
     along = [pos[k][0] for k in ("pelvis", "spine_1", "spine", "spine_3", "chest")]
     gaps = np.diff(along)  # the spine's joints evenly spaced from the pelvis to the chest
     assert gaps.min() > 0 and gaps.max() < 1.5 * gaps.min()
+    neck = [pos[k] for k in ("chest", "neck", "neck_2", "head")]
+    assert all(float((b - a) @ (pos["head"] - pos["chest"])) > 0
+               for a, b in itertools.pairwise(neck))
     doc = json.loads(res.artifacts["skeleton.json"])
     assert doc["quadruped"] == q and doc["classification"] == "quadruped"
     assert "humanoid" not in doc
