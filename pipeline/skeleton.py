@@ -59,7 +59,8 @@ TIE_DIGITS = 9
 # A cut loop's ends close only if this near in 3D, as a share of the skeleton's extent: a 2D
 # cycle of parts lying in front of each other (a hand over a hip) lifts to ends apart in depth.
 LOOP_CLOSE_SHARE = 0.02
-HEAD_BONES = frozenset({"head", "headEnd", "head_end"})  # template head joints (both kinds)
+# Template head joints (both kinds; a quadruped's upper neck joint carries horns and frills)
+HEAD_BONES = frozenset({"head", "headEnd", "head_end", "neck_2"})
 HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
                        ("Hand", "HandEnd", *biped_template.FINGER_BONES))
 SPUR = 1.5  # a side growth reaching less than this many body radii from its junction is none
