@@ -43,6 +43,10 @@ WRIST_NARROW = 0.85  # the narrowing is this thin against the window's median ra
 # much as toes reaching 6% of the height ahead of the ankles: geometry that tells more wins.
 GLTF_UP, GLTF_FRONT = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
 FORMAT_FRONT = 0.06
+# The face cue (the head reaching farther ahead of the neck than behind it) is weak: hair,
+# buns, hoods and helmets reach back. On 26 artist-rigged humanoids it disagreed with the
+# rig's facing on 10, toes on 1 (by 0.8% of the height), so it counts a fifth as much as toes.
+FACE_WEIGHT = 0.2
 SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # heights probed for the crotch and the legs' tops
 # The torso's joints as shares of the way up from the hip joints (0) to the neck (1), as
 # artists' rigs place them (Mixamo's auto-rigger puts Hips, Spine and Spine1 at 0.10, 0.28
@@ -747,7 +751,7 @@ def _forward(legs: list[_Leg], leg_paths: list[LimbPath], head: LimbPath, verts:
         f = (hv - neck) @ across
         face = float(f.max() + f.min())
     cues = {"toes": toes / (2 * height), "knees": knees / (2 * height), "face": face / height}
-    weights = {"toes": 1.0, "knees": 0.5, "face": 0.5, "format": 1.0}
+    weights = {"toes": 1.0, "knees": 0.5, "face": FACE_WEIGHT, "format": 1.0}
     if front is not None:
         cues["format"] = FORMAT_FRONT * float(front @ across)
     score = sum(weights[k] * v for k, v in cues.items())
