@@ -55,6 +55,8 @@ SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # heights probed for the crotch and the l
 HIPS_RISE, SPINE_RISE, CHEST_RISE = 0.1, 0.3, 0.5
 CLAVICLE_RISE = 2.0 / 3.0  # where the arms' clavicles leave the spine (Mixamo's Spine2: 0.73)
 HEAD_SHARE = 0.2  # the head joint (skull base) this far from the neck to the head top
+HEAD_THROUGH = 0.5  # a spine axis reaching this share of the way up the head runs through it
+NECK_WIDEN = 1.25  # the head begins where the neck's axis radius grows by this factor
 SHOULDER_SHARE = 0.5  # the shoulder joint this far from the spine to the upper arm
 TORSO_WIDTH = (0.55, 0.85)  # the spine's widest radius here: the torso's half width at the arms
 ANKLE_RANGE = (0.02, 0.12)  # ankle heights considered, shares of the height above the ground
@@ -798,6 +800,18 @@ def _point_at_height(points: F64, height: float, up: F64) -> F64:
     return np.asarray(points[i - 1] + t * (points[i] - points[i - 1]), np.float64)
 
 
+def _neck_top(path: LimbPath, below: float, up: F64) -> float:
+    """The height where the neck widens into the head: the first point above the path's
+    narrowest (under ``below``) that is NECK_WIDEN times as wide; ``below`` if none is."""
+    h = path.points @ up
+    low = np.flatnonzero(h <= below)
+    if len(low) == 0:
+        return below
+    k = int(low[np.argmin(path.radius[low])])
+    wide = np.flatnonzero((path.radius[k:] > NECK_WIDEN * path.radius[k]) & (h[k:] <= below))
+    return float(h[k + wide[0]]) if len(wide) else below
+
+
 def _lowered_neck(pos: dict[str, F64], arms: list[LimbPath], up: F64) -> float | None:
     """The height of the neck joint (the base of the neck) when it lies below the spine's
     top: the top of the shoulders (the upper arms' height plus their radius), where the
@@ -805,8 +819,7 @@ def _lowered_neck(pos: dict[str, F64], arms: list[LimbPath], up: F64) -> float |
     the chest; None when the spine's top is already there."""
     arm_r = float(np.mean([_thigh_radius(a.after_root()) for a in arms]))
     top = float(np.mean([pos[f"{s}UpperArm"] @ up for s in ("left", "right")])) + arm_r
-    floor = max(float(pos["chest"] @ up), float(np.mean([pos[f"{s}Shoulder"] @ up
-                                                          for s in ("left", "right")])))
+    floor = float(np.mean([pos[f"{s}Shoulder"] @ up for s in ("left", "right")]))
     return top if floor < top < float(pos["neck"] @ up) else None
 
 
@@ -846,9 +859,17 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
         # the head joint (the skull's base) where the spine's axis meets the head, or
         # above it (a boxy head's leaf may be a corner) at HEAD_SHARE of the way up from the
         # neck to the head's top when that is higher
+        # ... unless the spine's axis runs on past the head's middle (a big round head
+        # whose leaf is a tuft or a notch between ears): then on that axis at HEAD_SHARE
         top = spine.points[-1]
-        lift = neck_h + HEAD_SHARE * float((head.points[-1] - neck) @ up) - float(top @ up)
-        pos["head"] = top + max(lift, 0.0) * up
+        rise = float((head.points[-1] - neck) @ up)
+        lift = neck_h + HEAD_SHARE * rise - float(top @ up)
+        if float((top - neck) @ up) > HEAD_THROUGH * rise:
+            above = LimbPath(spine.points[i - 1:], spine.radius[i - 1:], [], [], [])
+            skull = max(neck_h + HEAD_SHARE * rise, _neck_top(above, neck_h + rise / 2, up))
+            pos["head"] = _point_at_height(above.points, skull, up)
+        else:
+            pos["head"] = top + max(lift, 0.0) * up
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     for side, lg in zip(("left", "right"), placed, strict=True):
         pos[side + "UpperLeg"] = lg.thigh
