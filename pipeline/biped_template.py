@@ -83,6 +83,7 @@ SHOULDER_INSET = 0.6  # ...no nearer the spine than this many torso half widths
 LEG_PROBE = (0.1, 0.3)  # a leg's upper part (its radius): these shares of the leg
 THIGH_FIT = (0.1, 0.4)  # the thigh's line is fitted to the axis over these shares of the leg
 HIP_ABOVE_CROTCH = 0.5  # hip joints this many thigh radii above the crotch
+UNDERSIDE_SPAN = 2.0  # the torso's underside holds the line inside for this many thigh radii
 HIP_RISE_MAX = 6.0  # a hip joint rises above the axis's leg root by at most this many thigh radii
 
 # Each finger's joints from the hand out (VRM humanBone suffixes; then its tip, "<finger>End").
@@ -365,7 +366,9 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     the legs' roots: its highest surface crossing below the pelvis node (where the axis's
     legs part), or, higher, the bottom of its span inside the body that holds ``probe`` (a
     height inside the torso): where the legs part at a coat's hem, the body goes on inside
-    the coat. None when nothing is there."""
+    the coat; or, higher, the surface the line last enters below ``probe`` when it then
+    stays inside past ``probe`` for UNDERSIDE_SPAN thigh radii (the torso over a loincloth,
+    a strap or thighs that touch). None when nothing is there."""
     roots = [lg.after_root() for lg in legs]
     mid = 0.5 * (roots[0].points[0] + roots[1].points[0])
     hits, entering = _vertical_hits(np.asarray(mesh.vertices, np.float64), rigged_faces(mesh),
@@ -373,11 +376,14 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     order = np.argsort(hits, kind="stable")
     hits, entering = hits[order], entering[order]
     below = hits[hits <= pelvis_h]
-    crotch = float(below.max()) if len(below) else None
+    found = [float(below.max())] if len(below) else []
     bottom = _span_bottom(hits, entering, probe)
-    if bottom is not None and (crotch is None or bottom > crotch):
-        return bottom
-    return crotch
+    found += [] if bottom is None else [bottom]
+    k = int(np.searchsorted(hits, probe))  # hits[k - 1] < probe <= hits[k]
+    thick = UNDERSIDE_SPAN * float(np.median([_thigh_radius(r) for r in roots]))
+    if 0 < k < len(hits) and entering[k - 1] and hits[k] - hits[k - 1] >= thick:
+        found.append(float(hits[k - 1]))  # the torso's own underside, over a loincloth
+    return max(found, default=None)
 
 
 def _span_bottom(hits: F64, entering: BoolA, probe: float) -> float | None:

@@ -15,7 +15,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from autoragdoll.pipeline import quadruped_template, samples
+from autoragdoll.pipeline import biped_template, quadruped_template, samples
 from autoragdoll.pipeline.biped_template import REQUIRED
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.orchestrator import MeshSource, run_pipeline
@@ -105,6 +105,36 @@ def test_hip_joints_rise_from_the_crotch_into_the_pelvis() -> None:
     for bone, joint in (("leftUpperLeg", "hip_l"), ("rightUpperLeg", "hip_r")):
         assert np.linalg.norm(_joint(res, bone) - np.array(truth[joint])) < 0.02, bone
     assert _joint(res, "hips")[1] >= _joint(res, "leftUpperLeg")[1] - 1e-9
+
+
+def _crotch_of(*extra: trimesh.Trimesh) -> float | None:
+    """The crotch height found between two box legs (x = +-0.11) under a box torso whose
+    underside is at 0.5 m, with the axis's legs parting lower (0.45 m, as where thighs touch)
+    and ``extra`` pieces added as they are (not joined)."""
+    def box(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> trimesh.Trimesh:
+        return trimesh.creation.box(bounds=[lo, hi])
+
+    parts = [box((-0.2, 0.5, -0.1), (0.2, 1.0, 0.1)), box((-0.18, 0.0, -0.07), (-0.04, 0.5, 0.07)),
+             box((0.04, 0.0, -0.07), (0.18, 0.5, 0.07)), *extra]
+    tm = trimesh.util.concatenate(parts)
+    mesh = samples.to_mesh(samples.Sample(tm, {}, {}, "humanoid"))
+    legs = [biped_template.LimbPath(np.array([[0.0, 0.45, 0.0], [x, 0.44, 0.0], [x, 0.0, 0.0]]),
+                                    np.full(3, 0.07), [], [], [0, 1]) for x in (-0.11, 0.11)]
+    return biped_template._crotch_height(mesh, legs, 0.45, 0.6, np.array([0.0, 1.0, 0.0]))
+
+
+def test_the_crotch_is_the_torsos_underside_above_a_strap_between_the_legs() -> None:
+    """A strap hanging between the legs below where the axis's legs part, and an open sheet
+    above (the line's crossings no longer nest), leave the crotch at the torso's underside,
+    not at the strap; a thin plate inside the torso, around the height probed, is no
+    underside."""
+    strap = trimesh.creation.box(bounds=[(-0.03, 0.40, -0.02), (0.03, 0.44, 0.02)])
+    sheet = trimesh.Trimesh([[-0.3, 1.1, -0.3], [0.3, 1.1, -0.3], [0.0, 1.1, 0.3]], [[0, 1, 2]])
+    assert _crotch_of() == pytest.approx(0.5)
+    assert _crotch_of(strap, sheet) == pytest.approx(0.5)
+    plate = trimesh.creation.box(bounds=[(-0.1, 0.58, -0.05), (0.1, 0.61, 0.05)])
+    found = _crotch_of(strap, sheet, plate)
+    assert found is not None and found < 0.55
 
 
 @pytest.mark.parametrize("points", [15, 22, 37, 51])
