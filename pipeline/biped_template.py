@@ -35,7 +35,7 @@ KNEE_SHARE = 0.5  # thigh / (thigh + shank), 0.245 / 0.491 H (ANATOMY.md)
 # knees sit this many leg radii ahead of the leg's axis, toward the kneecap, as riggers set
 # them (the pre-bend that tells a leg's IK which way it folds)
 KNEE_FORWARD = 1.0 / 3.0
-ELBOW_SHARE = 0.56  # upper arm / (upper arm + forearm), 0.186 / 0.332 H
+ELBOW_SHARE = 0.5  # upper arm / (upper arm + forearm): artists' rigs, median 0.49 over 18 (0.45-0.61)
 WRIST_SHARE = 0.755  # (upper arm + forearm) / whole arm with hand, 0.332 / 0.44 H
 WRIST_WINDOW = (0.62, 0.88)  # where a narrowing may mark the wrist, by share of the arm
 WRIST_NARROW = 0.85  # the narrowing is this thin against the window's median radius
