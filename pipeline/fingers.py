@@ -23,7 +23,7 @@ from autoragdoll.pipeline.results import F64, I64, BoolA
 
 SLICES = 64  # cuts from the start to the far end of the hand
 PROBE_SHARE, PROBE_EVERY = 0.4, 3  # first, every third of the far 40% cuts: any fingers at all?
-START = 0.5  # the cuts start this share of the forearm back from the wrist joint
+START = 0.44  # the cuts start this share of the forearm back from the wrist joint
 REACH = 1.3  # the hand: mesh within this many hand lengths (wrist to the axis's tip) past that
 WELD = 1e-4  # section end points closer than this many hand lengths are one point
 MERGE = 0.1  # loops whose centres are closer than this many hand lengths are one section
