@@ -807,11 +807,13 @@ def _point_at_height(points: F64, height: float, up: F64) -> F64:
 
 def _neck_top(path: LimbPath, below: float, up: F64) -> float:
     """The height where the neck widens into the head: the first point above the path's
-    narrowest (under ``below``) that is NECK_WIDEN times as wide; ``below`` if none is."""
+    narrowest (under ``below``, and below its widest there) that is NECK_WIDEN times as
+    wide; ``below`` if none is."""
     h = path.points @ up
     low = np.flatnonzero(h <= below)
     if len(low) == 0:
         return below
+    low = low[:int(np.argmax(path.radius[low])) + 1]  # the neck comes before the head's widest
     k = int(low[np.argmin(path.radius[low])])
     wide = np.flatnonzero((path.radius[k:] > NECK_WIDEN * path.radius[k]) & (h[k:] <= below))
     return float(h[k + wide[0]]) if len(wide) else below
