@@ -661,8 +661,10 @@ def _place_arm(arm: LimbPath, chest: F64, neck: F64, half_width: float, up: F64,
            "HandEnd": limb.points[-1]}
     w = int(np.argmin(np.linalg.norm(arm.points - wrist, axis=1)))
     e = int(np.argmin(np.linalg.norm(arm.points - elbow, axis=1)))
-    forks = [k for n, k in zip(arm.nodes, arm.node_index, strict=True)
-             if n in junctions and e < k < len(arm.points) - 2]
+    half = 0.5 * (float(arm.arc[e]) + float(arm.arc[w]))  # past the forearm's middle: a
+    forks = [k for n, k in zip(arm.nodes, arm.node_index, strict=True)  # fork nearer the
+             if n in junctions and e < k < len(arm.points) - 2  # elbow is a spike, no hand
+             and float(arm.arc[k]) > half]
     if forks:
         root = forks[0]
         if root <= w:  # the thumb parts at the wrist: the finger starts past the palm
