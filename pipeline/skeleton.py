@@ -63,7 +63,7 @@ LOOP_CLOSE_SHARE = 0.02
 HEAD_BONES = frozenset({"head", "headEnd", "head_end", "neck_2"})
 HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
                        ("Hand", "HandEnd", *biped_template.FINGER_BONES))
-SPUR = 1.5  # a side growth reaching less than this many body radii from its junction is none
+SPUR = 2.0  # a side growth reaching less than this many body radii from its junction is none
 PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
 DIGIT_MAX = 1.5  # a finger is at most this many hand lengths long
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
