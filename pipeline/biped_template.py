@@ -55,6 +55,7 @@ SPINE_SHARES = (1.0 / 3.0, 2.0 / 3.0)  # heights probed for the crotch and the l
 HIPS_RISE, SPINE_RISE, CHEST_RISE = 0.1, 0.3, 0.5
 CLAVICLE_RISE = 2.0 / 3.0  # where the arms' clavicles leave the spine (Mixamo's Spine2: 0.73)
 HEAD_SHARE = 0.2  # the head joint (skull base) this far from the neck to the head top
+HEAD_THROUGH = 0.5  # a spine axis reaching this share of the way up the head runs through it
 NECK_WIDEN = 1.25  # the head begins where the neck's axis radius grows by this factor
 SHOULDER_SHARE = 0.5  # the shoulder joint this far from the spine to the upper arm
 TORSO_WIDTH = (0.55, 0.85)  # the spine's widest radius here: the torso's half width at the arms
@@ -865,13 +866,20 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
         neck = _point_at_height(spine.points, neck_h, up)
         pos.update({b: p for b, p in _torso(np.vstack([spine.points[:i], neck]), thighs,
                                             up).items() if b != "clavicle"})
-        # the head joint (the skull's base) on the spine's axis HEAD_SHARE of the way up
-        # from the neck to the head's top, or where a long neck widens into the head when
-        # that is higher; at the axis's top when the axis stops short of it
+        # the head joint (the skull's base) where the spine's axis meets the head, or
+        # above it (a boxy head's leaf may be a corner) at HEAD_SHARE of the way up from the
+        # neck to the head's top when that is higher
+        # ... unless the spine's axis runs on past the head's middle (a big round head
+        # whose leaf is a tuft or a notch between ears): then on that axis at HEAD_SHARE
+        top = spine.points[-1]
         rise = float((head.points[-1] - neck) @ up)
-        above = LimbPath(spine.points[i - 1:], spine.radius[i - 1:], [], [], [])
-        skull = max(neck_h + HEAD_SHARE * rise, _neck_top(above, neck_h + rise / 2, up))
-        pos["head"] = _point_at_height(above.points, skull, up)
+        lift = neck_h + HEAD_SHARE * rise - float(top @ up)
+        if float((top - neck) @ up) > HEAD_THROUGH * rise:
+            above = LimbPath(spine.points[i - 1:], spine.radius[i - 1:], [], [], [])
+            skull = max(neck_h + HEAD_SHARE * rise, _neck_top(above, neck_h + rise / 2, up))
+            pos["head"] = _point_at_height(above.points, skull, up)
+        else:
+            pos["head"] = top + max(lift, 0.0) * up
     leg_r = float(np.median(np.concatenate([lg.radius for lg in legs])))
     for side, lg in zip(("left", "right"), placed, strict=True):
         pos[side + "UpperLeg"] = lg.thigh
