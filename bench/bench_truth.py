@@ -350,6 +350,22 @@ def _without(joints: np.ndarray, bones: np.ndarray, names: list[str | None],
             [n for n, k in zip(names, keep, strict=True) if k])
 
 
+def _kept(truth: dict[str, str | int], names: list[str | None], drop: set[str]
+          ) -> dict[str, str | int]:
+    """The humanBone map with the dropped joints left out and joint indices renumbered as
+    :func:`_without` renumbers them (a rig whose root, say, moves no vertex)."""
+    keep = np.array([n not in drop for n in names], bool)
+    index = np.cumsum(keep) - 1
+    out: dict[str, str | int] = {}
+    for bone, ref in truth.items():
+        if isinstance(ref, int):
+            if keep[ref]:
+                out[bone] = int(index[ref])
+        elif ref not in drop:
+            out[bone] = ref
+    return out
+
+
 def truth_table(paths: list[Path] | None = None, drop_controls: bool = False
                 ) -> list[dict[str, Any]]:
     """One row of scores per reference-rigged model: the dev set's, or ``paths`` (rigged GLBs;
@@ -361,9 +377,11 @@ def truth_table(paths: list[Path] | None = None, drop_controls: bool = False
         if not path.exists():
             continue
         joints, bones, names = skin_reference_named(path)
-        if drop_controls:
-            joints, bones, names = _without(joints, bones, names, rig_controls(path))
         truth = REFERENCE_HUMANOID.get(name) or named_reference(names)
+        if drop_controls:
+            drop = rig_controls(path)
+            truth = _kept(truth, names, drop)
+            joints, bones, names = _without(joints, bones, names, drop)
         res = run_pipeline(MeshSource(path.read_bytes(), path.suffix[1:]), PipelineOptions())
         v = res.mesh.vertices
         height = float(np.ptp(v @ res.mesh.up))
