@@ -194,6 +194,8 @@ def build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton) -> Template | Non
         return None
     arms = _arms(g, curve, roles, spine, head, legs, up, height)
     if arms is None:
+        spine, head, arms = _neck_above_arms(g, curve, roles, spine, head, legs, up, height)
+    if arms is None:
         return None
     lateral = horizontal(legs[0].after_root().points[0] - legs[1].after_root().points[0], up)
     arm_lat = horizontal(arms[0].points[-1] - arms[1].points[-1], up)
@@ -292,6 +294,25 @@ def _arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int], spine: LimbP
     return [best[True][2], best[False][2]]
 
 
+def _neck_above_arms(g: nx.Graph, curve: CurveSkeleton, roles: dict[str, int],
+                     spine: LimbPath, head: LimbPath, legs: list[LimbPath], up: F64,
+                     height: float) -> tuple[LimbPath, LimbPath, list[LimbPath] | None]:
+    """Spine, head and arms with the neck moved up the head's path to the lowest fork
+    from which two arms hang (neither raised: an ear or a crest stands up), for a figure
+    whose axis put the neck below its shoulders (a robot's boxy chest seen as its neck);
+    the paths unchanged and no arms when there is none."""
+    for k in head.nodes[1:-1]:
+        if g.degree(k) < 3:
+            continue
+        moved = {**roles, "neck": k}
+        spine2 = limb_path(g, curve, roles["pelvis"], k)
+        head2 = limb_path(g, curve, k, roles["head"])
+        arms = _arms(g, curve, moved, spine2, head2, legs, up, height)
+        if arms is not None and not any(_raised(a, up) for a in arms):
+            return spine2, head2, arms
+    return spine, head, None
+
+
 def _raised(path: LimbPath, up: F64) -> bool:
     """Whether a limb's tip stands above its root by more than ``RAISED_RISE`` of its reach."""
     d = np.asarray(path.points[-1] - path.points[0], np.float64)
@@ -368,7 +389,8 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     height inside the torso): where the legs part at a coat's hem, the body goes on inside
     the coat; or, higher, the surface the line last enters below ``probe`` when it then
     stays inside past ``probe`` for UNDERSIDE_SPAN thigh radii (the torso over a loincloth,
-    a strap or thighs that touch). None when nothing is there."""
+    a strap or thighs that touch), from outside the body: a surface entered from inside
+    another shell (a robot's overlapping parts) is no underside. None when nothing is there."""
     roots = [lg.after_root() for lg in legs]
     mid = 0.5 * (roots[0].points[0] + roots[1].points[0])
     hits, entering = _vertical_hits(np.asarray(mesh.vertices, np.float64), rigged_faces(mesh),
@@ -381,9 +403,21 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     found += [] if bottom is None else [bottom]
     k = int(np.searchsorted(hits, probe))  # hits[k - 1] < probe <= hits[k]
     thick = UNDERSIDE_SPAN * float(np.median([_thigh_radius(r) for r in roots]))
-    if 0 < k < len(hits) and entering[k - 1] and hits[k] - hits[k - 1] >= thick:
+    outside = 0 < k and _depth_below(hits, entering, float(hits[k - 1])) <= 0
+    if 0 < k < len(hits) and entering[k - 1] and outside and hits[k] - hits[k - 1] >= thick:
         found.append(float(hits[k - 1]))  # the torso's own underside, over a loincloth
     return max(found, default=None)
+
+
+def _depth_below(hits: F64, entering: BoolA, height: float) -> int:
+    """How many shells a vertical line is inside just below ``height``, from its sorted
+    crossings (one per shared edge that the line goes through)."""
+    tol = 1e-9 * max(1.0, float(np.abs(hits).max(initial=0.0)))
+    sel = hits < height - tol
+    h, e = hits[sel], entering[sel]
+    again = np.concatenate([np.zeros(min(len(h), 1), bool),
+                            (np.diff(h) <= tol) & (e[1:] == e[:-1])])
+    return int(np.sum(np.where(e[~again], 1, -1)))
 
 
 def _span_bottom(hits: F64, entering: BoolA, probe: float) -> float | None:
@@ -706,12 +740,20 @@ def _leaving(path: LimbPath, centre: F64, reach: float, up: F64, *, exact: bool 
 
 def _raised_root(limb: LimbPath, chest: F64, neck: F64, half_width: float, up: F64) -> LimbPath:
     """An arm held down meets the torso's outline at the armpit, below the shoulder: its
-    axis is prolonged back up along the upper arm's line to shoulder height (``SHOULDER_RISE``
-    of the way from the chest to the neck), no nearer the spine than ``SHOULDER_INSET``
-    half widths. An arm held out level, or raised, is left as it is."""
+    axis is prolonged back up along the upper arm's line, as seen from the front (the line
+    keeps its depth), to shoulder height (``SHOULDER_RISE`` of the way from the chest to the
+    neck), no nearer the spine sideways than ``SHOULDER_INSET`` half widths (a line that
+    gets there lower goes on straight up). An arm held out level, or raised, is left as it
+    is."""
     length = float(limb.arc[-1])
     p0, d = limb.at(ARM_PROBE[0] * length), limb.at(ARM_PROBE[1] * length)
+    side = horizontal(limb.points[-1] - chest, up)
+    if float(np.linalg.norm(side)) <= 0.0:
+        return limb
+    side = unit(side)
+    ahead = np.cross(up, side)  # the line keeps its depth: no drift behind or before the body
     d = d - p0
+    d = d - float(d @ ahead) * ahead
     norm = float(np.linalg.norm(d))
     if norm <= 0.0:
         return limb
@@ -723,12 +765,13 @@ def _raised_root(limb: LimbPath, chest: F64, neck: F64, half_width: float, up: F
         return limb
     t = np.linspace(0.0, rise / drop, 33)
     q = p0[None] - t[:, None] * d[None]
-    ok = np.linalg.norm(horizontal(q - chest, up), axis=1) >= SHOULDER_INSET * half_width
+    ok = (q - chest) @ side >= SHOULDER_INSET * half_width
     k = int(np.argmin(ok)) - 1 if not ok.all() else len(t) - 1
-    if k <= 0:
+    if k < 0:
         return limb
+    top = q[k] + (target - float(q[k] @ up)) * up  # short of the inset: straight on up
     rest = limb.arc > ARM_PROBE[0] * length  # the line replaces the bend into the armpit
-    return LimbPath(np.vstack([q[k], p0, limb.points[rest]]),
+    return LimbPath(np.vstack([top, p0, limb.points[rest]]),
                     np.concatenate([limb.radius[:1], limb.radius[:1], limb.radius[rest]]),
                     limb.branches, limb.nodes, [0])
 

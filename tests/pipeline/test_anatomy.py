@@ -137,6 +137,16 @@ def test_the_crotch_is_the_torsos_underside_above_a_strap_between_the_legs() -> 
     assert found is not None and found < 0.55
 
 
+def test_a_part_overlapping_the_torso_is_no_underside() -> None:
+    """A robot's chest modelled as a shell of its own that starts inside its waist: the
+    vertical line enters the chest's bottom from inside the waist, so that surface is no
+    underside, however thick the chest; the crotch stays at the waist's underside."""
+    chest = trimesh.creation.box(bounds=[(-0.15, 0.58, -0.08), (0.15, 0.9, 0.08)])
+    assert _crotch_of(chest) == pytest.approx(0.5)
+    strap = trimesh.creation.box(bounds=[(-0.03, 0.40, -0.02), (0.03, 0.44, 0.02)])
+    assert _crotch_of(strap, chest) == pytest.approx(0.5)
+
+
 @pytest.mark.parametrize("points", [15, 22, 37, 51])
 def test_a_bent_limb_bends_at_its_apex_whatever_its_sampling(points: int) -> None:
     """A knee whose turn tightens toward the shin (70 degrees over the middle 40% of the
@@ -773,3 +783,71 @@ def test_a_long_neck_gets_its_neck_joint_at_the_shoulders_and_its_head_above() -
     shares = torso_shares(skel)
     for bone, want in (("hips", 0.1), ("spine", 0.3), ("chest", 0.5)):
         assert abs(shares[bone] - want) < 0.05, shares
+
+
+def _robot_curve(arm_rise: float) -> tuple[Any, dict[str, int]]:
+    """A biped's curve skeleton whose axis put the neck (1.2 m) below the shoulders: both
+    arms leave the head's path at a fork at 1.45 m, rising by ``arm_rise`` to their tips."""
+    from autoragdoll.pipeline.results import CurveSkeleton
+
+    nodes = np.array([[-0.2, 0.0, 0.0], [0.2, 0.0, 0.0], [0.0, 0.9, 0.0], [0.0, 1.2, 0.0],
+                      [0.0, 1.45, 0.0], [0.0, 1.8, 0.0], [-0.8, 1.45 + arm_rise, 0.0],
+                      [0.8, 1.45 + arm_rise, 0.0], [0.0, 1.05, 0.0]])
+    pairs = [(0, 2), (1, 2), (2, 8), (8, 3), (3, 4), (4, 5), (4, 6), (4, 7)]
+    branches = tuple(np.linspace(nodes[a], nodes[z], 9) for a, z in pairs)
+    curve = CurveSkeleton(nodes=nodes, branches=branches, branch_nodes=np.array(pairs),
+                          branch_radius=tuple(np.full(9, 0.05) for _ in pairs),
+                          method="raycast")
+    roles = {"foot_l": 0, "foot_r": 1, "pelvis": 2, "chest": 8, "neck": 3, "head": 5}
+    return curve, roles
+
+
+def test_arms_above_a_low_neck_move_the_neck_up_to_their_fork() -> None:
+    """Arms that leave the head's path above the axis's neck (a robot's boxy chest seen as
+    its neck) are found once the neck moves up to their fork; the spine then runs to the
+    fork and the head from it. Two branches there that stand up (ears, a crest) are no
+    arms."""
+    up = np.array([0.0, 1.0, 0.0])
+    curve, roles = _robot_curve(0.0)
+    g = biped_template.curve_graph(curve)
+    spine = biped_template.limb_path(g, curve, roles["pelvis"], roles["neck"])
+    head = biped_template.limb_path(g, curve, roles["neck"], roles["head"])
+    legs = [biped_template.limb_path(g, curve, roles["pelvis"], roles[f])
+            for f in ("foot_l", "foot_r")]
+    assert biped_template._arms(g, curve, roles, spine, head, legs, up, 1.8) is None
+    spine2, head2, arms = biped_template._neck_above_arms(g, curve, roles, spine, head, legs,
+                                                          up, 1.8)
+    assert arms is not None
+    assert spine2.nodes == [2, 8, 3, 4] and head2.nodes == [4, 5]
+    assert sorted(a.nodes[-1] for a in arms) == [6, 7]
+    curve, roles = _robot_curve(0.6)  # tips 0.6 m above the fork: raised
+    g = biped_template.curve_graph(curve)
+    spine = biped_template.limb_path(g, curve, roles["pelvis"], roles["neck"])
+    head = biped_template.limb_path(g, curve, roles["neck"], roles["head"])
+    legs = [biped_template.limb_path(g, curve, roles["pelvis"], roles[f])
+            for f in ("foot_l", "foot_r")]
+    assert biped_template._neck_above_arms(g, curve, roles, spine, head, legs, up, 1.8)[2] is None
+
+
+def test_a_held_down_arms_upper_arm_rises_to_shoulder_height_at_its_own_depth() -> None:
+    """An arm held down whose axis leaves the torso low and shallow (A-pose, the armpit's
+    outline bending the axis): its upper arm goes back up the arm's line, as seen from the
+    front, to the shoulder's height, no nearer the spine sideways than SHOULDER_INSET half
+    widths (the line gets there lower, and goes on straight up), and at the depth of the arm's
+    line; it never swings behind the body or across to the other side."""
+    from autoragdoll.pipeline.biped_template import SHOULDER_INSET, SHOULDER_RISE, LimbPath
+
+    up = np.array([0.0, 1.0, 0.0])
+    chest, neck, half_width = np.array([0.0, 1.4, 0.0]), np.array([0.0, 1.55, 0.0]), 0.2
+    upper = np.linspace([0.225, 1.28, -0.10], [0.35, 1.2, -0.04], 6)
+    lower = np.linspace([0.35, 1.2, -0.04], [0.52, 0.91, 0.07], 12)[1:]
+    pts = np.vstack([upper, lower])
+    limb = LimbPath(pts, np.full(len(pts), 0.04), [0], [0, 1], [0, len(pts) - 1])
+    raised = biped_template._raised_root(limb, chest, neck, half_width, up)
+    top = raised.points[0]
+    assert top[1] == pytest.approx(float(chest[1] + SHOULDER_RISE * (neck[1] - chest[1])))
+    side = np.array([pts[-1, 0], 0.0, pts[-1, 2]]) / np.hypot(pts[-1, 0], pts[-1, 2])
+    ahead = np.cross(up, side)
+    assert SHOULDER_INSET * half_width <= float(top @ side) <= SHOULDER_INSET * half_width + 0.03
+    probe = limb.at(biped_template.ARM_PROBE[0] * float(limb.arc[-1]))
+    assert float((top - probe) @ ahead) == pytest.approx(0.0, abs=1e-9)
