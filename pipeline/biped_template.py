@@ -387,7 +387,9 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     the legs' roots: its highest surface crossing below the pelvis node (where the axis's
     legs part), or, higher, the bottom of its span inside the body that holds ``probe`` (a
     height inside the torso): where the legs part at a coat's hem, the body goes on inside
-    the coat; or, higher, the surface the line last enters below ``probe`` when it then
+    the coat; or, higher, the first surface the line enters from outside above the pelvis
+    node and below ``probe`` (the axis's legs may part below the trousers' underside); or,
+    higher, the surface the line last enters below ``probe`` when it then
     stays inside past ``probe`` for UNDERSIDE_SPAN thigh radii (the torso over a loincloth,
     a strap or thighs that touch), from outside the body: a surface entered from inside
     another shell (a robot's overlapping parts) is no underside. None when nothing is there."""
@@ -403,6 +405,9 @@ def _crotch_height(mesh: Mesh, legs: list[LimbPath], pelvis_h: float, probe: flo
     found += [] if bottom is None else [bottom]
     k = int(np.searchsorted(hits, probe))  # hits[k - 1] < probe <= hits[k]
     thick = UNDERSIDE_SPAN * float(np.median([_thigh_radius(r) for r in roots]))
+    above = [float(h) for h, e in zip(hits, entering, strict=True)
+             if pelvis_h < h < probe and e and _depth_below(hits, entering, float(h)) <= 0]
+    found += above[:1]  # the underside the line first enters above where the legs part
     outside = 0 < k and _depth_below(hits, entering, float(hits[k - 1])) <= 0
     if 0 < k < len(hits) and entering[k - 1] and outside and hits[k] - hits[k - 1] >= thick:
         found.append(float(hits[k - 1]))  # the torso's own underside, over a loincloth

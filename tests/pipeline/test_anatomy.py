@@ -147,6 +147,16 @@ def test_a_part_overlapping_the_torso_is_no_underside() -> None:
     assert _crotch_of(strap, chest) == pytest.approx(0.5)
 
 
+def test_the_crotch_is_the_first_underside_above_where_the_legs_part() -> None:
+    """Where the axis's legs part below the torso's underside (0.45 against 0.5 m), and a
+    shirt's shell inside the trousers and an open sheet above keep the crossings from
+    nesting, the crotch is the first surface the vertical between the legs enters from
+    outside above where the legs part: the trousers' underside, not the shirt's hem."""
+    shirt = trimesh.creation.box(bounds=[(-0.15, 0.55, -0.08), (0.15, 1.05, 0.08)])
+    sheet = trimesh.Trimesh([[-0.3, 1.1, -0.3], [0.3, 1.1, -0.3], [0.0, 1.1, 0.3]], [[0, 1, 2]])
+    assert _crotch_of(shirt, sheet) == pytest.approx(0.5)
+
+
 @pytest.mark.parametrize("points", [15, 22, 37, 51])
 def test_a_bent_limb_bends_at_its_apex_whatever_its_sampling(points: int) -> None:
     """A knee whose turn tightens toward the shin (70 degrees over the middle 40% of the
