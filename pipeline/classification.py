@@ -48,7 +48,7 @@ def classify(mesh: Mesh, curve: CurveSkeleton, *, biped_found: bool,
     h = verts @ up
     ground, height = float(h.min()), max(float(np.ptp(h)), 1e-12)
     flat = verts - np.outer(h, up)
-    extent = _longest_horizontal(flat)
+    extent = longest_horizontal(flat)
     degree = np.bincount(curve.branch_nodes.ravel(), minlength=len(curve.nodes))
     limbs = []
     for b, (a, z) in enumerate(curve.branch_nodes.tolist()):
@@ -77,7 +77,7 @@ def classify(mesh: Mesh, curve: CurveSkeleton, *, biped_found: bool,
     return Classification(kind, evidence)
 
 
-def _longest_horizontal(flat: F64) -> float:
+def longest_horizontal(flat: F64) -> float:
     """Longest extent of points (already flattened onto the ground plane) along their
     principal horizontal direction: independent of rotation about the up axis."""
     c = flat - flat.mean(axis=0)

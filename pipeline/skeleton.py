@@ -66,6 +66,7 @@ HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
 SPUR = 2.0  # a side growth reaching less than this many body radii from its junction is none
 PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
 DIGIT_MAX = 1.5  # a finger is at most this many hand lengths long
+STANDING_MIN = 1.0  # a biped's body, arms and head aside, is at least as tall as it is long
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
 
 
@@ -83,12 +84,51 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
         options: PipelineOptions, surface: RigSurface | None = None) -> Skeleton:
     """Build the named joint tree and bind every vertex to the bone that drives it.
 
-    ``surface`` is the run's shared ray index over the rigged faces (built when absent).
+    ``surface`` is the run's shared ray index over the rigged faces (built when absent). A
+    biped whose body, its arms and head aside, is not taller than it is long (a shark whose
+    fins the template took for legs) is built again without the biped template.
     """
+    skel = _build(mesh, axis, curve, decomposition, options=options, surface=surface)
+    if skel.classification != "biped":
+        return skel
+    ratio = standing_ratio(mesh, skel)
+    if ratio < STANDING_MIN:
+        skel = _build(mesh, axis, curve, decomposition, options=options, surface=surface,
+                      biped=False)
+    evidence = {**skel.diagnostics["classification"], "biped_standing_ratio": ratio}
+    return replace(skel, diagnostics={**skel.diagnostics, "classification": evidence})
+
+
+def standing_ratio(mesh: Mesh, skel: Skeleton) -> float:
+    """The rigged vertices' height over the longest horizontal extent of those a biped's
+    arms and head do not drive (its trunk, legs and whatever else hangs from them)."""
+    index = {n: i for i, n in enumerate(skel.names)}
+    tops = {index[skel.humanoid[b]] for b in ("leftUpperArm", "rightUpperArm", "head")
+            if b in skel.humanoid}
+    parents = np.asarray(skel.parents, np.int64)
+    above = np.zeros(len(parents), bool)
+    for j in range(len(parents)):  # parents precede children
+        above[j] = j in tops or (parents[j] >= 0 and above[parents[j]])
+    rig = np.asarray(mesh.rig_mask, bool)
+    keep = rig & ~above[np.asarray(skel.vertex_joint, np.int64)]
+    if keep.sum() < 2:
+        return float("inf")
+    up = np.asarray(mesh.up, np.float64)
+    verts = np.asarray(mesh.vertices, np.float64)
+    v = verts[keep]
+    h = v @ up
+    extent = classification.longest_horizontal(v - np.outer(h, up))
+    return float(np.ptp(verts[rig] @ up)) / max(extent, 1e-12)
+
+
+def _build(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Decomposition,
+           *, options: PipelineOptions, surface: RigSurface | None = None,
+           biped: bool = True) -> Skeleton:
+    """The skeleton, with the biped template tried only when ``biped``."""
     fixed = {int(n) for pair in axis.loops for n in pair}
     fixed |= {int(new) for new, old in curve.node_copies if int(old) in fixed}
     curve = straighten_tips(curve, keep=frozenset(fixed))
-    template = biped_template.build(mesh, axis, curve)
+    template = biped_template.build(mesh, axis, curve) if biped else None
     kind = classification.classify(mesh, curve, biped_found=template is not None,
                                    loops=axis.loops)
     if kind.kind == "quadruped":

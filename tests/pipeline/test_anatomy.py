@@ -861,3 +861,21 @@ def test_a_held_down_arms_upper_arm_rises_to_shoulder_height_at_its_own_depth() 
     assert SHOULDER_INSET * half_width <= float(top @ side) <= SHOULDER_INSET * half_width + 0.03
     probe = limb.at(biped_template.ARM_PROBE[0] * float(limb.arc[-1]))
     assert float((top - probe) @ ahead) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_body_longer_than_it_is_tall_is_no_biped() -> None:
+    """The T-posed humanoid stands: what its arms and head do not drive is narrower than the
+    figure is tall. Given a tail 1.5 m long held level behind it, the biped template still
+    fits, but that body is now longer than the figure is tall (as a shark's is, whose fins
+    the template takes for legs): it is built again without the template, and is no biped."""
+    plain = _run("humanoid").skeleton
+    assert plain.classification == "biped"
+    assert plain.diagnostics["classification"]["biped_standing_ratio"] >= 1.0
+    tail = trimesh.creation.capsule(height=1.5, radius=0.06, count=[12, 12])
+    tail.apply_translation([0.0, 0.75, -0.8])  # from inside the pelvis straight back
+    tm = trimesh.boolean.union([samples.make("humanoid").mesh, tail], engine="manifold")
+    skel = run_pipeline(samples.to_mesh(samples.Sample(tm, {}, {}, "humanoid")),
+                        PipelineOptions()).skeleton
+    ev = skel.diagnostics["classification"]
+    assert ev["biped_standing_ratio"] < 1.0 and not ev["biped_template"]
+    assert skel.classification != "biped" and not skel.humanoid
