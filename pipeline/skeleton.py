@@ -43,6 +43,7 @@ LONG_LIMB = 7.0  # a leaf branch longer than this many radii gets a middle joint
 GROUND_SHARE = 0.15  # leaves this low (share of the height) end legs
 FLEX_SEGMENT = 0.15  # with no template, trunk bones are at most this share of the axis's length
 TRUNK_SHARE = 0.9  # ...on paths at least this share as long as the longest (the trunk)
+TRUNK_THICK = 0.12  # ...and at least this share as thick as its thickest branch (not a spine ray)
 MIN_BONE = 1.0  # middle joints at least this many median radii apart along the axis
 UPRIGHT_DEG = 30.0  # a single chain whose ends lie this close to the up axis stands up
 BLOB = 3.0  # a branch shorter than this many radii (a head, a bump) gets no middle joint
@@ -493,7 +494,8 @@ def _principal_extent(points: F64) -> float:
 def _trunk_branches(curve: CurveSkeleton) -> set[int]:
     """Branches on a path (by arc length) through the curve skeleton's tree at least
     TRUNK_SHARE as long as its longest: the body and whatever continues it, and alike for
-    each of a symmetric shape's like limbs."""
+    each of a symmetric shape's like limbs; but not those under TRUNK_THICK as thick (by
+    median radius) as the thickest such branch (a fin's rays, thin rails)."""
     g = nx.minimum_spanning_tree(biped_template.curve_graph(curve), weight="length")
     reach: dict[tuple[int, int], float] = {}  # (u, v): longest path from v away from u
 
@@ -506,7 +508,11 @@ def _trunk_branches(curve: CurveSkeleton) -> set[int]:
     through = {int(g.edges[u, v]["branch"]): away(v, u) + g.edges[u, v]["length"] + away(u, v)
                for u, v in g.edges}
     longest = max(through.values(), default=0.0)
-    return {b for b, length in through.items() if length >= TRUNK_SHARE * longest}
+    trunk = {b for b, length in through.items() if length >= TRUNK_SHARE * longest}
+    thick = {b: float(np.median(curve.branch_radius[b])) if len(curve.branch_radius[b]) else 0.0
+             for b in trunk}
+    widest = max(thick.values(), default=0.0)
+    return {b for b in trunk if thick[b] >= TRUNK_THICK * widest}
 
 
 def _flex_joints(pts: F64, inner: list[int], step: float) -> list[int]:

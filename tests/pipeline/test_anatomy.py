@@ -879,3 +879,26 @@ def test_a_body_longer_than_it_is_tall_is_no_biped() -> None:
     ev = skel.diagnostics["classification"]
     assert ev["biped_standing_ratio"] < 1.0 and not ev["biped_template"]
     assert skel.classification != "biped" and not skel.humanoid
+
+
+def _spiny_fish() -> trimesh.Trimesh:
+    """A thick level body (radius 0.25, 2 m long) with five thin rays (radius 0.025) fanning
+    up 1.1 m from its back, a lionfish's dorsal spines."""
+    from autoragdoll.pipeline.samples import _capsule, _to_trimesh
+
+    parts = [_capsule((-1.0, 0.5, 0.0), (1.0, 0.5, 0.0), 0.25, 24)]
+    parts += [_capsule((x, 0.5, 0.0), (1.4 * x, 1.6, 0.0), 0.025, 12)
+              for x in np.linspace(-0.5, 0.5, 5)]
+    return _to_trimesh(parts, 24)
+
+
+def test_thin_rays_on_a_body_are_not_split_like_its_trunk() -> None:
+    """Paths from one ray's tip to another's are nearly as long as the body, but a ray a
+    tenth as thick as the body is no part of its trunk: it keeps its tip (and any bend)
+    and is not cut into even lengths the way a flexible body and tail are."""
+    skel = run_pipeline(samples.to_mesh(samples.Sample(_spiny_fish(), {}, {}, "fish")),
+                        PipelineOptions()).skeleton
+    pos = np.asarray(skel.positions)
+    assert skel.classification == "other"
+    assert int((pos[:, 1] > 0.85).sum()) <= 5  # at most one joint per ray above the body
+    assert int((pos[:, 1] <= 0.85).sum()) >= 4  # the body still bends along its length
