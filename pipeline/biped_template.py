@@ -57,6 +57,7 @@ CLAVICLE_RISE = 2.0 / 3.0  # where the arms' clavicles leave the spine (Mixamo's
 HEAD_SHARE = 0.2  # the head joint (skull base) this far from the neck to the head top
 HEAD_THROUGH = 0.5  # a spine axis reaching this share of the way up the head runs through it
 NECK_WIDEN = 1.25  # the head begins where the neck's axis radius grows by this factor
+NECK_SEARCH = 0.75  # ...looked for this share of the way from the neck to the head's top
 SHOULDER_SHARE = 0.5  # the shoulder joint this far from the spine to the upper arm
 TORSO_WIDTH = (0.55, 0.85)  # the spine's widest radius here: the torso's half width at the arms
 ANKLE_RANGE = (0.02, 0.12)  # ankle heights considered, shares of the height above the ground
@@ -859,15 +860,19 @@ def _point_at_height(points: F64, height: float, up: F64) -> F64:
 def _neck_top(path: LimbPath, below: float, up: F64) -> float:
     """The height where the neck widens into the head: the first point above the path's
     narrowest (under ``below``, and below its widest there) that is NECK_WIDEN times as
-    wide; ``below`` if none is."""
+    wide; where none is, the path's top when the path ends below ``below`` (a narrow neck
+    whose axis stops under the head), else -inf (a head that never widens out of its neck,
+    a big round one seen whole: the head then starts at the neck)."""
     h = path.points @ up
     low = np.flatnonzero(h <= below)
     if len(low) == 0:
-        return below
+        return -np.inf
     low = low[:int(np.argmax(path.radius[low])) + 1]  # the neck comes before the head's widest
     k = int(low[np.argmin(path.radius[low])])
     wide = np.flatnonzero((path.radius[k:] > NECK_WIDEN * path.radius[k]) & (h[k:] <= below))
-    return float(h[k + wide[0]]) if len(wide) else below
+    if len(wide):
+        return float(h[k + wide[0]])
+    return float(h.max()) if float(h.max()) < below else -np.inf
 
 
 def _lowered_neck(pos: dict[str, F64], arms: list[LimbPath], up: F64) -> float | None:
@@ -924,7 +929,8 @@ def _assemble(mesh: Mesh, spine: LimbPath, head: LimbPath, legs: list[LimbPath],
         lift = neck_h + HEAD_SHARE * rise - float(top @ up)
         if float((top - neck) @ up) > HEAD_THROUGH * rise:
             above = LimbPath(spine.points[i - 1:], spine.radius[i - 1:], [], [], [])
-            skull = max(neck_h + HEAD_SHARE * rise, _neck_top(above, neck_h + rise / 2, up))
+            skull = max(neck_h + HEAD_SHARE * rise,
+                        _neck_top(above, neck_h + NECK_SEARCH * rise, up))
             pos["head"] = _point_at_height(above.points, skull, up)
         else:
             pos["head"] = top + max(lift, 0.0) * up

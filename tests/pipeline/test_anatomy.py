@@ -902,3 +902,21 @@ def test_thin_rays_on_a_body_are_not_split_like_its_trunk() -> None:
     assert skel.classification == "other"
     assert int((pos[:, 1] > 0.85).sum()) <= 5  # at most one joint per ray above the body
     assert int((pos[:, 1] <= 0.85).sum()) >= 4  # the body still bends along its length
+
+
+def test_a_head_that_never_widens_out_of_its_neck_starts_at_the_neck() -> None:
+    """The neck's top is where the spine's axis widens by NECK_WIDEN above its narrowest;
+    an axis that stays as wide (a big round head seen whole, no neck between) has no such
+    point, and the head then starts at the neck rather than halfway up the head; a narrow
+    axis that stops short of the height searched up to ends where the head begins."""
+    from autoragdoll.pipeline.biped_template import NECK_WIDEN, LimbPath, _neck_top
+
+    up = np.array([0.0, 1.0, 0.0])
+    pts = np.stack([np.zeros(21), np.linspace(1.0, 2.0, 21), np.zeros(21)], axis=1)
+    flat = LimbPath(pts, np.full(21, 0.3), [0], [0, 1], [0, 20])
+    assert _neck_top(flat, 1.5, up) == -np.inf
+    stops = LimbPath(pts[:8], np.full(8, 0.05), [0], [0, 1], [0, 7])  # ends at 1.35 m
+    assert _neck_top(stops, 1.5, up) == pytest.approx(1.35)
+    radius = np.where(pts[:, 1] < 1.2, 0.1, 0.1 * NECK_WIDEN * 1.5)
+    necked = LimbPath(pts, radius, [0], [0, 1], [0, 20])
+    assert _neck_top(necked, 1.5, up) == pytest.approx(1.2)
