@@ -45,6 +45,7 @@ FLEX_SEGMENT = 0.15  # with no template, trunk bones are at most this share of t
 TRUNK_SHARE = 0.9  # ...on paths at least this share as long as the longest (the trunk)
 TRUNK_THICK = 0.12  # ...and at least this share as thick as its thickest branch (not a spine ray)
 MIN_BONE = 1.0  # middle joints at least this many median radii apart along the axis
+THIN_FLOOR = 0.4  # off the trunk, a branch's radius for bends and spacing: >= this x the body's
 UPRIGHT_DEG = 30.0  # a single chain whose ends lie this close to the up axis stands up
 BLOB = 3.0  # a branch shorter than this many radii (a head, a bump) gets no middle joint
 MIDDLE = (1.0 / 3.0, 2.0 / 3.0)  # where that middle joint may go, by arc length
@@ -440,6 +441,7 @@ def _place_joints(curve: CurveSkeleton, angle: float, *, flexible: bool = False)
     node_joint: dict[int, int] = {}
     trunk = _trunk_branches(curve) if flexible and len(curve.branches) > 1 else set()
     scale = _principal_extent(np.vstack([np.asarray(b, np.float64) for b in curve.branches]))
+    floor = THIN_FLOOR * _body_radius(curve)
 
     def joint_of_node(n: int) -> int:
         if n not in node_joint:
@@ -453,10 +455,10 @@ def _place_joints(curve: CurveSkeleton, angle: float, *, flexible: bool = False)
         a, z = (int(x) for x in curve.branch_nodes[b])
         leaf = degree[a] == 1 or degree[z] == 1
         radius = np.asarray(curve.branch_radius[b])
-        middle = _middle_indices(pts, radius, angle, leaf)
+        middle = _middle_indices(pts, radius, angle, leaf, 0.0 if b in trunk else floor)
         if b in trunk:
-            floor = MIN_BONE * float(np.median(radius)) if len(radius) else 0.0
-            middle = _flex_joints(pts, middle, max(FLEX_SEGMENT * scale, floor))
+            gap = MIN_BONE * float(np.median(radius)) if len(radius) else 0.0
+            middle = _flex_joints(pts, middle, max(FLEX_SEGMENT * scale, gap))
         chain = [joint_of_node(a)]
         for i in middle:
             chain.append(len(positions))
@@ -468,18 +470,26 @@ def _place_joints(curve: CurveSkeleton, angle: float, *, flexible: bool = False)
                    node_joint)
 
 
-def _middle_indices(pts: F64, radius: F64, angle: float, leaf: bool) -> list[int]:
-    """Indices of middle joints: bends above ``angle`` and, on long limbs, one in the middle."""
+def _middle_indices(pts: F64, radius: F64, angle: float, leaf: bool, floor: float = 0.0
+                    ) -> list[int]:
+    """Indices of middle joints: bends above ``angle`` and, on long limbs, one in the middle.
+    Bends and spacing are measured in the branch's median radius, or ``floor`` where that is
+    thinner (an antenna's wiggles are no bends); a long thin limb still gets its middle joint."""
     seg_len = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
     if len(pts) < 3 or seg_len < BLOB * max(float(np.mean(radius)), 1e-12):
         return []
-    tol = RDP_SHARE * float(np.median(radius)) if len(radius) else 0.0
-    keep = _rdp(pts, max(tol, 1e-12))
+    scale = max(float(np.median(radius)) if len(radius) else 0.0, floor)
+    keep = _rdp(pts, max(RDP_SHARE * scale, 1e-12))
     keep = _drop_gentle(pts, keep, angle)
     inner = keep[1:-1]
     if leaf:
         inner = _add_limb_middle(pts, radius, inner)
-    return _spaced(pts, sorted(inner), MIN_BONE * float(np.median(radius)))
+    return _spaced(pts, sorted(inner), MIN_BONE * scale)
+
+
+def _body_radius(curve: CurveSkeleton) -> float:
+    """The thickest branch's median radius (the body's)."""
+    return max((float(np.median(r)) for r in curve.branch_radius if len(r)), default=0.0)
 
 
 def _principal_extent(points: F64) -> float:

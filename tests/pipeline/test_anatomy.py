@@ -920,3 +920,30 @@ def test_a_head_that_never_widens_out_of_its_neck_starts_at_the_neck() -> None:
     radius = np.where(pts[:, 1] < 1.2, 0.1, 0.1 * NECK_WIDEN * 1.5)
     necked = LimbPath(pts, radius, [0], [0, 1], [0, 20])
     assert _neck_top(necked, 1.5, up) == pytest.approx(1.2)
+
+
+def _antennae(wiggle: float) -> trimesh.Trimesh:
+    """A thick level body (radius 0.25) with two thin antennae (radius 0.02) rising 1.2 m
+    from its front end, each zigzagging ``wiggle`` to either side of its line."""
+    from autoragdoll.pipeline.samples import _capsule, _to_trimesh
+
+    parts = [_capsule((-1.0, 0.5, 0.0), (1.0, 0.5, 0.0), 0.25, 24)]
+    for side in (-0.1, 0.1):
+        rise = np.linspace(0.0, 1.2, 9)
+        pts = [(0.9, 0.6, side)] + [(1.0 + 0.7 * r, 0.6 + r, side + wiggle * (-1) ** i)
+                                    for i, r in enumerate(rise)]
+        parts += [_capsule(a, b, 0.02, 10) for a, b in zip(pts[:-1], pts[1:], strict=False)]
+    return _to_trimesh(parts, 24)
+
+
+def test_an_antennas_wiggles_of_its_own_width_are_no_bends() -> None:
+    """Bends and joint spacing along a branch are measured in its radius, but never in less
+    than THIN_FLOOR of the body's: an antenna a twelfth as thick as its body, wiggling by its
+    own thickness, is straight at the body's scale and gets no joint at each wiggle (the
+    old rule gave the pair 7 joints above the body)."""
+    skel = run_pipeline(samples.to_mesh(samples.Sample(_antennae(0.02), {}, {}, "bug")),
+                        PipelineOptions()).skeleton
+    pos = np.asarray(skel.positions)
+    assert int((pos[:, 1] > 0.85).sum()) <= 4  # at most two joints along each antenna
+    assert int((pos[:, 1] <= 0.85).sum()) >= 4  # the body still bends along its length
+
