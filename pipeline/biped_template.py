@@ -60,7 +60,9 @@ NECK_WIDEN = 1.25  # the head begins where the neck's axis radius grows by this 
 NECK_SEARCH = 0.75  # ...looked for this share of the way from the neck to the head's top
 SHOULDER_SHARE = 0.5  # the shoulder joint this far from the spine to the upper arm
 TORSO_WIDTH = (0.55, 0.85)  # the spine's widest radius here: the torso's half width at the arms
-ANKLE_RANGE = (0.02, 0.12)  # ankle heights considered, shares of the height above the ground
+ANKLE_RANGE = (0.02, 0.08)  # ankle heights considered, shares of the height above the ground
+# (an adult's ankle joint is at 0.039 of the height: a foot widening out above 0.08 is a boot's
+# or a trouser cuff's top, not the ankle)
 ANKLE_DEFAULT = 0.05  # ankle height when the foot does not widen out of the shin
 FOOT_WIDEN = 1.35  # the foot begins where the slice grows this much longer than the shin
 SHIN_SLICES = (0.12, 0.25)  # heights whose slices measure the shin's length front to back

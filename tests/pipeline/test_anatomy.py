@@ -947,3 +947,26 @@ def test_an_antennas_wiggles_of_its_own_width_are_no_bends() -> None:
     assert int((pos[:, 1] > 0.85).sum()) <= 4  # at most two joints along each antenna
     assert int((pos[:, 1] <= 0.85).sum()) >= 4  # the body still bends along its length
 
+
+def _foot_points(widen_top: float) -> np.ndarray:
+    """Points of a leg 1.0 m tall's lowest quarter: a shin 0.1 m long front to back, and a
+    foot 0.25 m long from the ground up to ``widen_top``."""
+    rng = np.random.default_rng(3)
+    shin = np.column_stack([rng.uniform(-0.05, 0.05, 4000), rng.uniform(0.0, 0.25, 4000)])
+    foot = np.column_stack([rng.uniform(-0.05, 0.2, 4000), rng.uniform(0.0, widen_top, 4000)])
+    pts = np.vstack([shin, foot])
+    return np.column_stack([pts[:, 0], pts[:, 1], np.zeros(len(pts))])
+
+
+@pytest.mark.parametrize(("widen_top", "ankle"), [(0.05, 0.05), (0.07, 0.07), (0.1, 0.075)])
+def test_the_ankle_is_where_the_foot_widens_but_never_a_boots_top(widen_top: float,
+                                                                  ankle: float) -> None:
+    """The ankle joint is where the foot widens out of the shin, up to ANKLE_RANGE's top
+    (0.08 of the height; an adult's ankle is at 0.039): a foot widening out higher up, as
+    a boot's or a trouser cuff's top does, puts the ankle no higher than that (it had
+    been at the widening's top, here 0.1)."""
+    from autoragdoll.pipeline.biped_template import _ankle_height
+
+    up, ahead = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    got = _ankle_height(_foot_points(widen_top), up, ahead, 0.0, 1.0)
+    assert got == pytest.approx(ankle, abs=0.011)
