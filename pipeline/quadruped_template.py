@@ -69,6 +69,11 @@ LEG_JOINTS = ("upper", "lower", "hock", "foot", "toe")  # each leg's joints, bod
 # these shares of the way from the foot joint up to the upper one.
 LOWER_RANGE = (0.4, 0.9)
 ENDS = frozenset({"head_end", "tail_end"})
+# A leg pair's lower legs split into two sides, each with at least this share of their
+# vertices (at least PAIR_MIN_VERTICES in all), or the pair stays as the axis placed it.
+PAIR_SIDE_SHARE = 0.2
+PAIR_MIN_VERTICES = 20
+PAIR_ALONG = 0.2  # ...within this share of the way to the other pair's feet, along the body
 
 
 def build(mesh: Mesh, curve: CurveSkeleton,
@@ -292,6 +297,7 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
                            f"{leg}_toe": f"{leg}_foot"})
             chains[leg] = [base] + [f"{leg}_{k}" for k in LEG_JOINTS]
             paths.append((leg, lp))
+    _spread_pairs(mesh, up, left, pos)
     _centre_body(pos, left)
     bones = list(pos)
     index = {b: i for i, b in enumerate(bones)}
@@ -323,6 +329,38 @@ def _sides(where: str, legs: list[dict[str, F64]], centre: F64, left: F64) -> li
         other = "right" if first == "left" else "left"
         return [f"{where}_{first}", f"{where}_{other}"]
     return [f"{where}_{'left' if o > 0 else 'right'}" for o in offset]
+
+
+def _spread_pairs(mesh: Mesh, up: F64, left: F64, pos: dict[str, F64]) -> None:
+    """Move the two legs of a pair that stand on one side of the mesh (seen one behind the
+    other, the lifting left both at one depth) onto their own sides: the lower legs'
+    vertices (below the pair's lower joints, within PAIR_ALONG of its feet along the body)
+    split at the middle of their sideways extent, and each leg's joints move onto the median
+    of its side's half. A pair already on the two sides, or whose halves hold under
+    PAIR_SIDE_SHARE of those vertices each, is left as placed."""
+    verts = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.rig_mask, bool)]
+    ahead = np.cross(left, up)
+    feet = {w: np.mean([pos[f"{w}_{s}_foot"] @ ahead for s in ("left", "right")])
+            for w in ("front", "hind")}
+    along, lateral, height = verts @ ahead, verts @ left, verts @ up
+    for where, other in (("front", "hind"), ("hind", "front")):
+        legs = [f"{where}_left", f"{where}_right"]
+        top = min(float(pos[f"{leg}_lower"] @ up) for leg in legs)
+        near = np.abs(along - feet[where]) <= PAIR_ALONG * abs(feet[where] - feet[other])
+        lat = lateral[near & (height <= top)]
+        if len(lat) < PAIR_MIN_VERTICES:
+            continue
+        mid = 0.5 * (float(lat.min()) + float(lat.max()))
+        halves = (lat[lat >= mid], lat[lat < mid])
+        if min(len(h) for h in halves) < PAIR_SIDE_SHARE * len(lat):
+            continue
+        now = [0.5 * float((pos[f"{leg}_lower"] + pos[f"{leg}_foot"]) @ left) for leg in legs]
+        if (now[0] - mid) * (now[1] - mid) < 0.0:
+            continue  # on the two sides already
+        for leg, half, at in zip(legs, halves, now, strict=True):
+            shift = (float(np.median(half)) - at) * left
+            for k in LEG_JOINTS:
+                pos[f"{leg}_{k}"] = pos[f"{leg}_{k}"] + shift
 
 
 def _centre_body(pos: dict[str, F64], left: F64) -> None:

@@ -970,3 +970,24 @@ def test_the_ankle_is_where_the_foot_widens_but_never_a_boots_top(widen_top: flo
     up, ahead = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
     got = _ankle_height(_foot_points(widen_top), up, ahead, 0.0, 1.0)
     assert got == pytest.approx(ankle, abs=0.011)
+
+
+def test_a_quadrupeds_legs_stand_on_their_own_sides_of_the_mesh() -> None:
+    """Where the lifting leaves two legs of a pair at one depth (both on one side), each
+    leg's joints move onto its own side of the mesh's lower legs: the sample's feet stand
+    0.17 m either side of its middle."""
+    from autoragdoll.pipeline.quadruped_template import LEG_JOINTS, _spread_pairs
+
+    res = _run("quadruped")
+    skel, mesh = res.skeleton, res.mesh
+    pos = {role: np.array(skel.positions[skel.names.index(name)])
+           for role, name in skel.quadruped.items()}
+    left = np.cross(np.asarray(skel.up), np.asarray(skel.forward))
+    for k in LEG_JOINTS:  # the front right leg laid onto the front left one's side
+        p = pos[f"front_right_{k}"]
+        pos[f"front_right_{k}"] = p + float((pos[f"front_left_{k}"] - p) @ left) * left
+    _spread_pairs(mesh, np.asarray(skel.up), left, pos)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        for where in ("front", "hind"):
+            assert float(pos[f"{where}_{side}_foot"] @ left) == pytest.approx(sign * 0.17,
+                                                                               abs=0.03)
