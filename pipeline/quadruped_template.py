@@ -73,6 +73,9 @@ ENDS = frozenset({"head_end", "tail_end"})
 # vertices (at least PAIR_MIN_VERTICES in all), or the pair stays as the axis placed it.
 PAIR_SIDE_SHARE = 0.2
 PAIR_MIN_VERTICES = 20
+TRUNK_TURN_DEG = 30.0  # the legs' own axis is forward when this near the axis's (degrees)
+LEG_BAND = 0.2  # ...the legs: the rigged vertices this share of the height above the ground
+LEG_BAND_LONG = 1.3  # ...standing at least this many times as long as wide (singular values)
 PAIR_ALONG = 0.2  # ...within this share of the way to the other pair's feet, along the body
 
 
@@ -253,7 +256,7 @@ def _assemble(mesh: Mesh, g: nx.Graph, curve: CurveSkeleton, up: F64, ground: fl
     """Template joints in parent-first order, and the curve branches each chain claims."""
     body = (limb_path(g, curve, hind_end, front_end) if hind_end != front_end
             else _across(g, curve, hind_end, hind_pair, front_pair, up))
-    forward = unit(horizontal(body.points[-1] - body.points[0], up))
+    forward = _trunk_axis(mesh, up, unit(horizontal(body.points[-1] - body.points[0], up)))
     left = unit(np.cross(up, forward))
     centre = body.at(0.5 * float(body.arc[-1]))
     bl = float(body.arc[-1])
@@ -329,6 +332,29 @@ def _sides(where: str, legs: list[dict[str, F64]], centre: F64, left: F64) -> li
         other = "right" if first == "left" else "left"
         return [f"{where}_{first}", f"{where}_{other}"]
     return [f"{where}_{'left' if o > 0 else 'right'}" for o in offset]
+
+
+def _trunk_axis(mesh: Mesh, up: F64, forward: F64) -> F64:
+    """Forward along the body's own length: the principal horizontal direction of the rigged
+    vertices within LEG_BAND of the height above the ground (the four lower legs, which
+    stand in a rectangle longer than it is wide), signed as ``forward`` (the axis's hind end
+    to its front end, which a leg lifted to the wrong depth turns aside); ``forward`` itself
+    where that band is not LEG_BAND_LONG times as long as it is wide or the two directions
+    differ by more than TRUNK_TURN_DEG."""
+    verts = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.rig_mask, bool)]
+    h = verts @ up
+    low = verts[h <= float(h.min()) + LEG_BAND * max(float(np.ptp(h)), 1e-12)]
+    if len(low) < PAIR_MIN_VERTICES:
+        return forward
+    flat = low - np.outer(low @ up, up)
+    flat = flat - flat.mean(axis=0)
+    _, sv, vt = np.linalg.svd(flat[:: max(1, len(flat) // 20000)], full_matrices=False)
+    if sv[0] < LEG_BAND_LONG * sv[1]:
+        return forward
+    axis = unit(horizontal(vt[0], up))
+    if float(axis @ forward) < 0.0:
+        axis = -axis
+    return axis if float(axis @ forward) >= np.cos(np.deg2rad(TRUNK_TURN_DEG)) else forward
 
 
 def _spread_pairs(mesh: Mesh, up: F64, left: F64, pos: dict[str, F64]) -> None:

@@ -991,3 +991,17 @@ def test_a_quadrupeds_legs_stand_on_their_own_sides_of_the_mesh() -> None:
         for where in ("front", "hind"):
             assert float(pos[f"{where}_{side}_foot"] @ left) == pytest.approx(sign * 0.17,
                                                                                abs=0.03)
+
+
+def test_a_quadrupeds_forward_runs_along_its_trunk() -> None:
+    """The axis's hind-to-front line turns aside where a leg was lifted to the wrong depth;
+    forward runs along the rectangle the four lower legs stand in instead (here the
+    sample's +x), unless that is more than TRUNK_TURN_DEG away (then the axis's line stands)."""
+    from autoragdoll.pipeline.quadruped_template import TRUNK_TURN_DEG, _trunk_axis
+
+    res = _run("quadruped")
+    up = np.asarray(res.mesh.up)
+    for turn, want in ((15.0, np.array([1.0, 0.0, 0.0])), (TRUNK_TURN_DEG + 15.0, None)):
+        skew = Rotation.from_euler("y", turn, degrees=True).apply([1.0, 0.0, 0.0])
+        got = _trunk_axis(res.mesh, up, skew)
+        assert got @ (skew if want is None else want) > 0.999
