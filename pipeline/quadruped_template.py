@@ -69,6 +69,9 @@ LEG_JOINTS = ("upper", "lower", "hock", "foot", "toe")  # each leg's joints, bod
 # these shares of the way from the foot joint up to the upper one.
 LOWER_RANGE = (0.4, 0.9)
 ENDS = frozenset({"head_end", "tail_end"})
+# A ground contact whose path up to its junction drops by less than this share of its
+# length lies along the floor (a tail): it may be left out of the four legs.
+LEG_DROP = 0.5
 # A leg pair's lower legs split into two sides, each with at least this share of their
 # vertices (at least PAIR_MIN_VERTICES in all), or the pair stays as the axis placed it.
 PAIR_SIDE_SHARE = 0.2
@@ -92,16 +95,18 @@ def build(mesh: Mesh, curve: CurveSkeleton,
     leaves = [int(n) for n in g.nodes if g.degree(n) == 1]
     feet, copies = _feet(curve, leaves, up, ground, height, CONTACT_APART * max(extent, height),
                          loops)
+    spare = copies | {f for f in feet if _lying(g, curve, f, up)}
     legs = [leg for four in itertools.combinations(feet, 4)
-            if set(feet) - set(four) <= copies  # a split leg's copy may be one too many
+            if set(feet) - set(four) <= spare  # a split leg's copy, a tail on the floor
             and (leg := _legs(g, curve, list(four))) is not None]
     if not legs:
         return None
-    roots, pairs = min(legs, key=lambda rp: (round(_pair_cost(curve, rp[0], rp[1]), 9),
+    roots, pairs = min(legs, key=lambda rp: (sum(f in spare - copies for f in rp[0]),
+                                             round(_pair_cost(curve, rp[0], rp[1]), 9),
                                              _feet_apart(curve, rp[1])))
     ends = [_outer_root(g, curve, roots, pair, other) for pair, other in
             ((pairs[0], pairs[1]), (pairs[1], pairs[0]))]
-    others = [n for n in leaves if n not in feet]
+    others = [n for n in leaves if n not in roots and n not in copies]  # a floor tail stays
     dist = [nx.single_source_dijkstra_path_length(g, e, weight="length") for e in ends]
     heads = [n for n in others if n in dist[0] and float(np.min([d[n] for d in dist])) >= MIN_TAIL * height]
     if not heads:
@@ -121,6 +126,21 @@ def build(mesh: Mesh, curve: CurveSkeleton,
             break  # else the "tail" is much the thicker: it is the head and neck
     return _assemble(mesh, g, curve, up, ground, hind_end, front_end, hind_pair, front_pair, head,
                      tail)
+
+
+def _lying(g: nx.Graph, curve: CurveSkeleton, foot: int, up: F64) -> bool:
+    """Whether a foot lies along the ground rather than stands on it: its path up to the
+    first junction drops by under LEG_DROP of its length (a tail on the floor, not a leg)."""
+    node, prev, path = foot, -1, [foot]
+    while g.degree(node) <= 2 and len(path) <= g.number_of_nodes():
+        nxt = [n for n in g.neighbors(node) if n != prev]
+        if not nxt:
+            return False
+        prev, node = node, int(nxt[0])
+        path.append(node)
+    limb = limb_path(g, curve, node, foot)
+    drop = float((limb.points[0] - limb.points[-1]) @ up)
+    return drop < LEG_DROP * float(limb.arc[-1])
 
 
 def _feet_apart(curve: CurveSkeleton, pairs: tuple[tuple[int, ...], tuple[int, ...]]) -> float:

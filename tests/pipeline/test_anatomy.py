@@ -1005,3 +1005,27 @@ def test_a_quadrupeds_forward_runs_along_its_trunk() -> None:
         skew = Rotation.from_euler("y", turn, degrees=True).apply([1.0, 0.0, 0.0])
         got = _trunk_axis(res.mesh, up, skew)
         assert got @ (skew if want is None else want) > 0.999
+
+
+def test_a_tail_lying_on_the_ground_is_no_hind_leg() -> None:
+    """The sample quadruped with a long tail (radius 5 cm) that drops from its rump to the
+    floor and lies 1.1 m along it: five ground contacts, of which the four legs are the
+    ones whose paths drop from the body; the hind feet stay on the hind legs (0.45 m
+    behind the middle), not on the tail's tip, and the tail is the template's tail (the
+    old rule needed exactly four contacts and fell back to a generic skeleton)."""
+    import manifold3d
+
+    base = samples.make("quadruped")
+    body = manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.asarray(base.mesh.vertices, np.float32),
+        tri_verts=np.asarray(base.mesh.faces, np.uint32)))
+    tail = [samples._capsule((-0.7, 0.9, 0.0), (-1.1, 0.06, 0.0), 0.05, 16),
+            samples._capsule((-1.1, 0.06, 0.0), (-2.2, 0.06, 0.0), 0.05, 16)]
+    s = samples.Sample(samples._to_trimesh([body, *tail], 24), {}, {}, "quadruped")
+    skel = run_pipeline(samples.to_mesh(s), PipelineOptions(physics_preview=False)).skeleton
+    assert skel.classification == "quadruped"
+    for side in ("left", "right"):
+        foot = skel.positions[skel.names.index(skel.quadruped[f"hind_{side}_foot"])]
+        assert abs(float(foot[0]) + 0.45) < 0.1, (side, foot)
+    tail = skel.positions[skel.names.index(skel.quadruped["tail_3"])]
+    assert float(tail[0]) < -1.2  # the tail's chain runs out along the floor
