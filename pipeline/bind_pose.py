@@ -78,6 +78,25 @@ def skinned_placements(header: dict[str, Any], data: bytes, fmt: str,
     return out
 
 
+def skinned_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
+    """Frames of ``scene`` (trimesh's parse of the same file) that draw a skinned mesh."""
+    nodes = _list(header.get("nodes"))
+    skinned = {i for i, n in enumerate(nodes)
+               if isinstance(n, dict) and _is_index(n.get("skin")) and "mesh" in n}
+    if not skinned:
+        return set()
+    index = _frame_indices(nodes)
+    parents = scene.graph.transforms.parents
+    out = set()
+    for frame in scene.graph.nodes_geometry:
+        k = index.get(frame)
+        if k is None:  # a primitive's own frame under a mesh node of several primitives
+            k = index.get(str(parents.get(frame)))
+        if k in skinned:
+            out.add(str(frame))
+    return out
+
+
 def attached_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
     """Frames of ``scene`` (trimesh's parse of the same file) that draw an unskinned mesh
     hanging from a skin's joint (the joint node itself or one below it), in a file with a

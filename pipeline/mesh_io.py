@@ -13,7 +13,9 @@ bind-pose joints are ``B @ inv(inverseBindMatrix)``, in the same frame.
 
 Vertices are merged by position (seams in UV or normals do not split a body), degenerate
 faces and unreferenced vertices are dropped, and connected bodies are labelled, largest
-(by area) first. ``rig_mask`` keeps the bodies worth rigging, grown from the largest: a
+(by area) first. ``rig_mask`` keeps the bodies worth rigging, grown from the largest (or,
+in a glTF whose skinned meshes all lie apart from the largest body's region, from the
+largest skinned one: scenery placed beside a rigged character is not what was rigged): a
 body whose bounding box touches the rigged region's box is rigged when it has at least
 ``min_component_share`` of the largest body's area, or when it sticks out of that box
 (a limb of a figure assembled from separate parts). Small bodies inside the region (eyes,
@@ -141,6 +143,7 @@ class _Part:
     uv: NDArray[np.float64] | None  # (k, 2)
     color: NDArray[np.float64] | None  # (4,)
     attached: bool = False  # an unskinned mesh hanging from a skin's joint (a prop)
+    skinned: bool = False  # a glTF skinned mesh (placed at its skin's bind pose)
 
 
 # ---------------------------------------------------------------------------- public API
@@ -165,10 +168,12 @@ def load_mesh(data: bytes, *, file_type: str, options: PipelineOptions) -> Mesh:
                                                  max_elements=vertex_cap(options))
     scene = _parse(_lenient_text(data, fmt), fmt)
     attached: set[str] = set()
+    skinned: set[str] = set()
     if fmt in ("glb", "gltf"):
         placements = bind_pose.skinned_placements(header, data, fmt, scene)
         attached = bind_pose.attached_frames(header, scene)
-    parts = _scene_parts(scene, placements, attached)
+        skinned = bind_pose.skinned_frames(header, scene)
+    parts = _scene_parts(scene, placements, attached, skinned)
     if not parts and _sniff(data) is None:
         raise UnreadableMesh(
             f"no geometry parsed from {len(data)} bytes: not valid {fmt} data (garbage or truncated)",
@@ -539,17 +544,19 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _scene_parts(scene: trimesh.Scene, placements: dict[str, NDArray[np.float64]],
-                 attached: AbstractSet[str] = frozenset()) -> list[_Part]:
+                 attached: AbstractSet[str] = frozenset(),
+                 skinned: AbstractSet[str] = frozenset()) -> list[_Part]:
     """Every triangle geometry of the scene placed by its node's world transform, or by
     ``placements`` (frame -> world matrix: a skinned mesh's bind matrix); the frames in
-    ``attached`` are props."""
+    ``attached`` are props, those in ``skinned`` skinned meshes."""
     parts: list[_Part] = []
     for node in scene.graph.nodes_geometry:
         transform, name = scene.graph[node]
         geom = scene.geometry.get(name)
         if isinstance(geom, trimesh.Trimesh):
             placed = placements.get(node, transform)
-            parts += [replace(p, attached=str(node) in attached)
+            parts += [replace(p, attached=str(node) in attached,
+                              skinned=str(node) in skinned)
                       for p in _geometry_parts(geom, np.asarray(placed, np.float64))]
     return parts
 
@@ -608,6 +615,7 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions,
                         stage=STAGE)
     verts, faces, uv = _concatenate(parts)
     prop_face = np.repeat([p.attached for p in parts], [len(p.faces) for p in parts])
+    skin_face = np.repeat([p.skinned for p in parts], [len(p.faces) for p in parts])
     _check_finite(verts)
     verts, faces, uv = _merge_by_position(verts, faces, uv)
     if quantum > 0.0:
@@ -619,7 +627,7 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions,
         raise EmptyMesh("every face is degenerate (zero area)", stage=STAGE)
     if not keep.all():
         faces, cross, double_area = faces[keep], cross[keep], double_area[keep]
-        prop_face = prop_face[keep]
+        prop_face, skin_face = prop_face[keep], skin_face[keep]
     verts, faces, uv = _drop_unreferenced(verts, faces, uv)
     _check_limits(len(verts), len(faces), options)
     component, areas = _components(len(verts), faces, 0.5 * double_area)
@@ -627,7 +635,9 @@ def _build(parts: list[_Part], *, fmt: str, options: PipelineOptions,
     props = body_faces == 0
     if props.any() and not _spans_figure(verts, faces[~prop_face]):
         props[:] = False  # a robot of rigid parts on bones: its attached meshes are its body
-    rig_mask = _rig_mask(verts, component, areas, options.min_component_share, props=props)
+    skinned = np.bincount(component[faces[:, 0]], weights=skin_face, minlength=len(areas)) > 0
+    rig_mask = _rig_mask(verts, component, areas, options.min_component_share, props=props,
+                         skinned=skinned)
     return Mesh(
         vertices=frozen_array(verts, np.float64),
         faces=frozen_array(faces, np.int64),
@@ -851,8 +861,12 @@ def _spans_figure(verts: NDArray[np.float64], faces: NDArray[np.int64]) -> bool:
 def _rig_mask(
     verts: NDArray[np.float64], component: NDArray[np.int64], areas: NDArray[np.float64],
     min_share: float, props: NDArray[np.bool_] | None = None,
+    skinned: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.bool_]:
-    """Vertices of the bodies to rig, grown from the largest body that is not a prop.
+    """Vertices of the bodies to rig, grown from the largest body that is not a prop; where
+    every one of the ``skinned`` bodies (per body: holds a glTF skinned mesh) lies apart
+    from that region, grown again from the largest of those: what the artist rigged, not
+    scenery beside it.
 
     A body joins when its box touches the rigged region (the union box of the bodies
     chosen so far, grown by a margin) and it is either big (area >= ``min_share`` of the
@@ -864,6 +878,20 @@ def _rig_mask(
     lo, hi = _component_boxes(verts, component, len(areas))
     free = np.ones(len(areas), np.bool_) if props is None or props.all() else ~props
     first = int(np.flatnonzero(free)[0])
+    chosen = _grown(lo, hi, areas, free, first, min_share)
+    if skinned is not None and (free & skinned).any():
+        margin = TOUCH_MARGIN_REL * float(np.linalg.norm(hi[first] - lo[first]))
+        near = np.all((lo <= hi[chosen].max(axis=0) + margin)
+                      & (hi >= lo[chosen].min(axis=0) - margin), axis=1)
+        if not (near & free & skinned).any():  # every skinned body lies apart from it
+            chosen = _grown(lo, hi, areas, free, int(np.flatnonzero(free & skinned)[0]),
+                            min_share)
+    return chosen[component]
+
+
+def _grown(lo: NDArray[np.float64], hi: NDArray[np.float64], areas: NDArray[np.float64],
+           free: NDArray[np.bool_], first: int, min_share: float) -> NDArray[np.bool_]:
+    """Per body: rigged, growing from body ``first`` (see :func:`_rig_mask`)."""
     margin = TOUCH_MARGIN_REL * float(np.linalg.norm(hi[first] - lo[first]))
     big = (areas >= min_share * areas[first]) & free
     chosen = np.zeros(len(areas), np.bool_)
@@ -875,7 +903,7 @@ def _rig_mask(
         sticks_out = np.any((lo < region_lo) | (hi > region_hi), axis=1)
         new = touching & (big | sticks_out) & free & ~chosen
         if not new.any():
-            return chosen[component]
+            return chosen
         chosen |= new
 
 

@@ -28,11 +28,13 @@ def _sword() -> trimesh.Trimesh:
     return blade
 
 
-def _gltf(skinned: trimesh.Trimesh, attached: list[trimesh.Trimesh]) -> bytes:
+def _gltf(skinned: trimesh.Trimesh, attached: list[trimesh.Trimesh],
+          scenery: tuple[trimesh.Trimesh, ...] = ()) -> bytes:
     """A .gltf: node 0 the armature (children: the skinned mesh node 1 and joint 2), joint 2
     (the hips) -> joint 3 (the hand); every ``attached`` mesh is an unskinned node under
-    the hand joint. Joints stand at the origin, so the meshes stay as given."""
-    meshes = [skinned, *attached]
+    the hand joint, every ``scenery`` mesh an unskinned node of the scene's own. Joints
+    stand at the origin, so the meshes stay as given."""
+    meshes = [skinned, *attached, *scenery]
     blob = b""
     views: list[dict[str, Any]] = []
     accessors: list[dict[str, Any]] = []
@@ -55,12 +57,16 @@ def _gltf(skinned: trimesh.Trimesh, attached: list[trimesh.Trimesh]) -> bytes:
     ibm = add(np.tile(np.eye(4, dtype=np.float32).reshape(-1), 2), componentType=5126, count=2,
               type="MAT4")
     props = [{"name": f"Prop{k}", "mesh": k + 1} for k in range(len(attached))]
+    free = [{"name": f"Scenery{k}", "mesh": 1 + len(attached) + k} for k in range(len(scenery))]
+    first_free = 4 + len(props)
     doc = {
-        "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+        "asset": {"version": "2.0"}, "scene": 0,
+        "scenes": [{"nodes": [0, *range(first_free, first_free + len(free))]}],
         "nodes": [{"name": "Armature", "children": [1, 2]},
                   {"name": "Body", "mesh": 0, "skin": 0},
                   {"name": "Hips", "children": [3]},
-                  {"name": "Hand", "children": list(range(4, 4 + len(props)))}, *props],
+                  {"name": "Hand", "children": list(range(4, 4 + len(props)))}, *props,
+                  *free],
         "meshes": prims, "skins": [{"joints": [2, 3], "inverseBindMatrices": ibm}],
         "buffers": [{"byteLength": len(blob), "uri": "data:application/octet-stream;base64,"
                      + base64.b64encode(blob).decode()}],
@@ -101,3 +107,19 @@ def test_a_robot_of_parts_on_its_bones_is_rigged_as_its_body() -> None:
     assert _rigged_share(mesh, body) == 1.0
     res = run_pipeline(MeshSource(data, "gltf"), PipelineOptions(physics_preview=False))
     assert res.skeleton.classification == "biped"
+
+
+def test_scenery_beside_a_skinned_figure_is_not_what_is_rigged() -> None:
+    """An unskinned block of scenery 30 m away, with more surface than the figure (a stage,
+    an exported level): the rig grows from the skinned figure, not from the biggest body, so
+    the figure is rigged as a biped and the block is carried unrigged."""
+    body = _figure()
+    block = trimesh.creation.box(extents=(6.0, 3.0, 6.0))
+    block.apply_translation([30.0, 1.5, -40.0])
+    data = _gltf(body, [], scenery=(block,))
+    mesh = mesh_io.load_mesh(data, file_type="gltf", options=PipelineOptions())
+    assert _rigged_share(mesh, body) == 1.0
+    assert _rigged_share(mesh, block) == 0.0
+    res = run_pipeline(MeshSource(data, "gltf"), PipelineOptions(physics_preview=False))
+    assert res.skeleton.classification == "biped"
+    assert float(np.max(np.abs(res.skeleton.positions[:, 0]))) < 1.0  # the block is at x = 30
