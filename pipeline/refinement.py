@@ -22,6 +22,7 @@ from autoragdoll.pipeline.errors import DegenerateSkeleton
 from autoragdoll.pipeline.geometry import RigSurface, inside_spans
 from autoragdoll.pipeline.results import (
     F64,
+    I64,
     BoolA,
     ChordalAxis,
     CurveSkeleton,
@@ -35,6 +36,10 @@ STAGE = "refinement"
 SPLIT_SHARE = 0.3  # share of a leaf branch's points seeing two intervals to split it
 GAP_SHARE = 0.15  # a gap must exceed this share of the first interval to count
 THIN_SPAN = 0.25  # spans inside the body shallower than this share of a ray's deepest are skipped
+# Depth continuity along a branch (see _track), in units of the branch's median radius: a
+# span that is not a point's own choice costs OFF_TRACK, a thin one THIN_COST more.
+OFF_TRACK = 0.5
+THIN_COST = 0.5
 SECOND_NEIGHBOURS = 4  # the report's four nearest neighbours
 # Concave hull of a branch's second projection: shapely's ratio, the longest hull edge kept as a
 # share of the range between the shortest and longest edge of the points' triangulation
@@ -57,7 +62,8 @@ def raycast(mesh: Mesh, proj: Projection, axis: ChordalAxis,
     split = 0
     copies: list[tuple[int, int]] = []
     for b, (pts2, (first, second, two)) in enumerate(
-            zip(axis.branches, _intervals(rig, proj, list(axis.branches)), strict=True)):
+            zip(axis.branches, _intervals(rig, proj, list(axis.branches),
+                                               list(axis.branch_radius)), strict=True)):
         depth = _fill_missing(first)
         p3 = _to_world(proj, pts2, depth)
         a, z = (int(x) for x in axis.branch_nodes[b])
@@ -66,7 +72,7 @@ def raycast(mesh: Mesh, proj: Projection, axis: ChordalAxis,
         radii.append(np.asarray(axis.branch_radius[b], np.float64))
         ends.append((a, z))
         if is_leaf and two.mean() >= SPLIT_SHARE:
-            far = _to_world(proj, pts2, _fill_missing(np.where(two, second, first)))
+            far = _to_world(proj, pts2, _fill_missing(np.where(np.isnan(second), first, second)))
             leaf_end = z if axis.node_degree[z] == 1 else a
             new_node = len(axis.nodes) + split
             branches3.append(far)
@@ -127,14 +133,19 @@ def second_projection(mesh: Mesh, proj: Projection, rough: CurveSkeleton,
 # ----------------------------------------------------------------------------- helpers
 
 
-def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
-               ) -> list[tuple[F64, F64, F64]]:
-    """Per point of each branch: middle depth of the first and of the last interval, and
+def _intervals(rig: RigSurface, proj: Projection, branches: list[F64],
+               radii: list[F64] | None = None) -> list[tuple[F64, F64, F64]]:
+    """Per point of each branch: middle depth of its near and of its far interval, and
     whether two exist.
 
-    Returns (first (k,), second (k,), two (k,) bool) per branch; NaN where a ray misses.
+    Returns (first (k,), second (k,), two (k,) bool) per branch: NaN where a ray misses
+    (``second`` where it finds under two spans); ``two`` where two thick spans lie apart.
     One ray per point, cast along the view direction from in front of the whole mesh; all
-    branches' rays go in one query (each ray's hits do not depend on the others).
+    branches' rays go in one query (each ray's hits do not depend on the others). Each
+    point's near interval is the first thick one (see THIN_SPAN) and its far one the last,
+    unless another keeps the branch's depth continuous (:func:`_track`, with ``radii`` the
+    branches' (k,) radii): one leg seen behind another, thinner in places, is followed
+    along its length rather than swapped for the other leg where it narrows.
     """
     u, v, d = proj.basis
     lo = float(proj.depth.min()) - 1.0 - float(np.ptp(proj.depth))
@@ -143,7 +154,7 @@ def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
     dirs = np.broadcast_to(d, origins.shape)
     ray, loc, entering = rig.all_crossings(origins, np.ascontiguousarray(dirs))
     k = len(pts2)
-    first, second = np.full(k, np.nan), np.full(k, np.nan)
+    spans: list[F64] = [np.zeros((0, 2))] * k
     two = np.zeros(k, bool)
     if len(ray):
         t = loc @ d
@@ -152,16 +163,67 @@ def _intervals(rig: RigSurface, proj: Projection, branches: list[F64]
         starts = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]]))
         stops = np.append(starts[1:], len(ray))
         for i, a, z in zip(ray[starts].tolist(), starts.tolist(), stops.tolist(), strict=True):
-            hits = _thick_spans(inside_spans(*_dedupe(t[a:z], entering[a:z])))
+            hits = inside_spans(*_dedupe(t[a:z], entering[a:z]))
             if len(hits) < 2:
                 continue
-            first[i] = 0.5 * (hits[0] + hits[1])
-            if len(hits) >= 4 and hits[2] - hits[1] > GAP_SHARE * (hits[1] - hits[0]):
-                second[i] = 0.5 * (hits[-2] + hits[-1])
-                two[i] = True
-    cuts = np.cumsum([len(b) for b in branches])[:-1]
-    return list(zip(np.split(first, cuts), np.split(second, cuts), np.split(two, cuts),
-                    strict=True))
+            spans[i] = hits[: len(hits) // 2 * 2].reshape(-1, 2)  # unnested odd: pairs in order
+            thick = _thick_spans(hits)
+            two[i] = len(thick) >= 4 and thick[2] - thick[1] > GAP_SHARE * (thick[1] - thick[0])
+    out = []
+    lo_i = 0
+    for b, pts in enumerate(branches):
+        own = spans[lo_i:lo_i + len(pts)]
+        scale = _track_scale(pts, None if radii is None else radii[b])
+        first = _track(own, scale, far=False)
+        second = np.where([len(x) >= 2 for x in own], _track(own, scale, far=True), np.nan)
+        out.append((first, second, two[lo_i:lo_i + len(pts)]))
+        lo_i += len(pts)
+    return out
+
+
+def _track_scale(pts: F64, radius: F64 | None) -> float:
+    """Depth change that costs one unit along a branch: its median radius (else its mean
+    point spacing)."""
+    if radius is not None and len(radius) and float(np.median(radius)) > 0.0:
+        return float(np.median(radius))
+    step = np.linalg.norm(np.diff(pts, axis=0), axis=1) if len(pts) > 1 else np.ones(1)
+    return max(float(step.mean()), 1e-12)
+
+
+def _track(spans: list[F64], scale: float, *, far: bool) -> F64:
+    """(k,) middle depth of one span per point, NaN where a ray found none: the path through
+    the points' spans that costs least, a depth jump costing its size over ``scale`` and a
+    span costing OFF_TRACK where it is not the point's own choice (the first thick span, or
+    the last with ``far``) and THIN_COST more where it is thin (Viterbi)."""
+    k = len(spans)
+    out = np.full(k, np.nan)
+    mids, unary = [], []
+    for sp in spans:
+        if len(sp) == 0:
+            mids.append(np.zeros(0))
+            unary.append(np.zeros(0))
+            continue
+        depth = sp[:, 1] - sp[:, 0]
+        thick = depth >= THIN_SPAN * depth.max()
+        own = int(np.flatnonzero(thick)[-1 if far else 0])
+        cost = np.where(np.arange(len(sp)) == own, 0.0, OFF_TRACK) + np.where(thick, 0.0, THIN_COST)
+        mids.append(sp.mean(axis=1))
+        unary.append(cost)
+    seen = [i for i in range(k) if len(mids[i])]
+    if not seen:
+        return out
+    total = unary[seen[0]].copy()
+    back: list[I64] = []
+    for prev, cur in zip(seen[:-1], seen[1:], strict=True):
+        jump = np.abs(mids[cur][:, None] - mids[prev][None, :]) / scale + total[None, :]
+        back.append(np.argmin(jump, axis=1))
+        total = jump.min(axis=1) + unary[cur]
+    pick = int(np.argmin(total))
+    for step in range(len(seen) - 1, -1, -1):
+        out[seen[step]] = mids[seen[step]][pick]
+        if step:
+            pick = int(back[step - 1][pick])
+    return out
 
 
 def _thick_spans(hits: F64) -> F64:
