@@ -27,10 +27,13 @@ from autoragdoll.pipeline.geometry import RigSurface
 from autoragdoll.pipeline.options import PipelineOptions
 from autoragdoll.pipeline.results import (
     ChordalAxis,
+    CurveSkeleton,
+    Decomposition,
     Mesh,
     PipelineResult,
     Projection,
     Silhouette,
+    Skeleton,
     Triangulation,
 )
 from autoragdoll.pipeline.timing import ProgressHook, StageTimer
@@ -108,22 +111,19 @@ def run_pipeline(
     if side is not None:  # a long body seen nearly from its side: look from exactly its side
         sil, tri, axis, _ = _look(mesh, side, opts, timer)
         proj = side
-    if opts.lifting == "raycast":
-        with timer.stage("refinement"):
-            surface = RigSurface.build(mesh)  # one ray index (BVH) for every ray-casting stage
-            curve = refinement.raycast(mesh, proj, axis, surface)
-    else:
-        with timer.stage("refinement"):
-            surface = RigSurface.build(mesh)
-            rough = refinement.slab_lift(mesh, proj, axis)
-        with timer.stage("decomposition"):
-            rough_parts = decomposition.run(mesh, rough)
-        with timer.stage("refinement"):
-            curve = refinement.second_projection(mesh, proj, rough, rough_parts)
-    with timer.stage("decomposition"):
-        decomp = decomposition.run(mesh, curve)
-    with timer.stage("skeleton"):
-        skel = skeleton.run(mesh, axis, curve, decomp, options=opts, surface=surface)
+    with timer.stage("refinement"):
+        surface = RigSurface.build(mesh)  # one ray index (BVH) for every ray-casting stage
+    curve, decomp, skel = _lift_and_build(mesh, proj, axis, opts, timer, surface)
+    if skel.classification != "biped":
+        # no biped: look again along the thinnest horizontal direction (a standing walker's
+        # front, a four-legged animal's exact side); see _better_look for which is kept
+        front = projection.front_view(mesh, proj, options=opts)
+        if front is not None:
+            sil2, tri2, axis2, _ = _look(mesh, front, opts, timer)
+            again = _lift_and_build(mesh, front, axis2, opts, timer, surface)
+            if _better_look(again[2], skel):
+                proj, sil, tri, axis = front, sil2, tri2, axis2
+                curve, decomp, skel = again
     with timer.stage("skinning") as report:
         skin = skinning.run(mesh, skel, options=opts, surface=surface, progress=report)
     with timer.stage("ragdoll"):
@@ -175,6 +175,46 @@ def run_pipeline(
         artifacts=artifacts, timings=timings, diagnostics=diagnostics,
         physics_preview=motion, working_mesh=None if px is None else px.mesh,
     )
+
+
+def _better_look(again: Skeleton, first: Skeleton) -> bool:
+    """Whether the second look's skeleton is kept over the first's (no biped): it fits a
+    template the first did not (a biped, or a quadruped where the first fit none), or
+    stands on more separate ground contacts (feet the first look saw one behind the
+    other), or both are quadrupeds (an animal is rigged from its exact side)."""
+    if again.classification != first.classification and first.classification == "other":
+        return True
+    if again.classification == "biped":
+        return True
+    if again.classification == first.classification == "quadruped":
+        return True
+    return again.classification == first.classification and _feet(again) > _feet(first)
+
+
+def _feet(skel: Skeleton) -> int:
+    """Separate ground contacts the skeleton's classification counted."""
+    return int(skel.diagnostics["classification"]["ground_contacts"])
+
+
+def _lift_and_build(mesh: Mesh, proj: Projection, axis: ChordalAxis, opts: PipelineOptions,
+                    timer: StageTimer, surface: RigSurface
+                    ) -> tuple[CurveSkeleton, Decomposition, Skeleton]:
+    """Lifted curve skeleton, decomposition and animation skeleton of one look, timed."""
+    if opts.lifting == "raycast":
+        with timer.stage("refinement"):
+            curve = refinement.raycast(mesh, proj, axis, surface)
+    else:
+        with timer.stage("refinement"):
+            rough = refinement.slab_lift(mesh, proj, axis)
+        with timer.stage("decomposition"):
+            rough_parts = decomposition.run(mesh, rough)
+        with timer.stage("refinement"):
+            curve = refinement.second_projection(mesh, proj, rough, rough_parts)
+    with timer.stage("decomposition"):
+        decomp = decomposition.run(mesh, curve)
+    with timer.stage("skeleton"):
+        skel = skeleton.run(mesh, axis, curve, decomp, options=opts, surface=surface)
+    return curve, decomp, skel
 
 
 def _look(mesh: Mesh, view: Projection, opts: PipelineOptions, timer: StageTimer, *,

@@ -877,7 +877,8 @@ def test_a_body_longer_than_it_is_tall_is_no_biped() -> None:
     skel = run_pipeline(samples.to_mesh(samples.Sample(tm, {}, {}, "humanoid")),
                         PipelineOptions()).skeleton
     ev = skel.diagnostics["classification"]
-    assert ev["biped_standing_ratio"] < 1.0 and not ev["biped_template"]
+    # the view kept may be the second look along its thinnest side, where no template fits
+    assert ev.get("biped_standing_ratio", 0.0) < 1.0 and not ev["biped_template"]
     assert skel.classification != "biped" and not skel.humanoid
 
 
