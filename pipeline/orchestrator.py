@@ -117,12 +117,12 @@ def run_pipeline(
     if skel.classification != "biped":
         # no biped: look again along the thinnest horizontal direction (a standing walker's
         # front, a four-legged animal's exact side); see _better_look for which is kept
-        front = projection.front_view(mesh, proj, options=opts)
-        if front is not None:
-            sil2, tri2, axis2, _ = _look(mesh, front, opts, timer)
-            again = _lift_and_build(mesh, front, axis2, opts, timer, surface)
+        thin = projection.thin_view(mesh, proj, options=opts)
+        if thin is not None:
+            sil2, tri2, axis2, _ = _look(mesh, thin, opts, timer)
+            again = _lift_and_build(mesh, thin, axis2, opts, timer, surface)
             if _better_look(again[2], skel):
-                proj, sil, tri, axis = front, sil2, tri2, axis2
+                proj, sil, tri, axis = thin, sil2, tri2, axis2
                 curve, decomp, skel = again
     with timer.stage("skinning") as report:
         skin = skinning.run(mesh, skel, options=opts, surface=surface, progress=report)

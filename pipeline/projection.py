@@ -151,6 +151,19 @@ def front_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> 
     height = float(np.ptp(fp.pts @ fp.up))
     if height < FRONT_UPRIGHT * float(np.ptp(fp.flat @ fp.long)):
         return None
+    return _thin_view(mesh, current, fp)
+
+
+def thin_view(mesh: Mesh, current: Projection, *, options: PipelineOptions) -> Projection | None:
+    """The view along the rigged surface's thinnest horizontal direction (a standing
+    figure's front, a four-legged animal's side), or None when ``current`` is not seen from
+    the side or already sees it this way."""
+    fp = _footprint(mesh, current, options)
+    return None if fp is None else _thin_view(mesh, current, fp)
+
+
+def _thin_view(mesh: Mesh, current: Projection, fp: _Footprint) -> Projection | None:
+    """``mesh`` seen along ``fp``'s thinnest horizontal direction, unless ``current`` is."""
     if abs(float(fp.thin @ current.basis[2])) > FRONT_SAME_COS:
         return None
     return _seen_along(mesh, current, _unit(fp.thin), fp, current.area, 1)

@@ -487,11 +487,13 @@ def test_separated_fingers_get_phalanx_chains_a_closed_hand_none() -> None:
 
 def test_quadruped_tail_joint_sits_at_the_tails_root() -> None:
     """The tail's first joint is where the tail leaves the body (the sample's body ends
-    0.2 m behind its hips), not at the pelvis; tail_mid lies between it and the tip."""
+    0.2 m behind its hips, at x = -0.65), not at the pelvis; tail_mid lies between it and
+    the tip."""
     skel = _run("quadruped", end_joints=True).skeleton
     pos = {role: skel.positions[skel.names.index(name)] for role, name in skel.quadruped.items()}
     tip = skel.positions[skel.names.index("tail_end")]
-    assert pos["tail"][0] < pos["pelvis"][0] - 0.1
+    assert abs(pos["tail"][0] + 0.65) < 0.1
+    assert pos["tail"][0] < pos["pelvis"][0] - 0.08
     assert tip[0] < pos["tail_mid"][0] < pos["tail"][0]
 
 
