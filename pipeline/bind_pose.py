@@ -66,16 +66,8 @@ def skinned_placements(header: dict[str, Any], data: bytes, fmt: str,
                 binds[i] = matrix
     if not binds:
         return {}
-    index = _frame_indices(nodes)
-    parents = scene.graph.transforms.parents
-    out = {}
-    for frame in scene.graph.nodes_geometry:
-        k = index.get(frame)
-        if k is None:  # a primitive's own frame under a mesh node of several primitives
-            k = index.get(str(parents.get(frame)))
-        if k in binds and not _same_placement(binds[k], scene.graph[frame][0]):
-            out[frame] = binds[k]
-    return out
+    return {frame: binds[k] for frame, k in _frame_nodes(nodes, scene)
+            if k in binds and not _same_placement(binds[k], scene.graph[frame][0])}
 
 
 def skinned_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
@@ -85,16 +77,7 @@ def skinned_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
                if isinstance(n, dict) and _is_index(n.get("skin")) and "mesh" in n}
     if not skinned:
         return set()
-    index = _frame_indices(nodes)
-    parents = scene.graph.transforms.parents
-    out = set()
-    for frame in scene.graph.nodes_geometry:
-        k = index.get(frame)
-        if k is None:  # a primitive's own frame under a mesh node of several primitives
-            k = index.get(str(parents.get(frame)))
-        if k in skinned:
-            out.add(str(frame))
-    return out
+    return {frame for frame, k in _frame_nodes(nodes, scene) if k in skinned}
 
 
 def attached_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
@@ -122,15 +105,20 @@ def attached_frames(header: dict[str, Any], scene: trimesh.Scene) -> set[str]:
 
     props = {i for i, n in enumerate(nodes) if isinstance(n, dict) and "mesh" in n
              and not _is_index(n.get("skin")) and on_joint(i)}
+    return {frame for frame, k in _frame_nodes(nodes, scene) if k in props}
+
+
+def _frame_nodes(nodes: list[Any], scene: trimesh.Scene) -> list[tuple[str, int | None]]:
+    """Each geometry frame of ``scene`` (trimesh's parse of the file) with the glTF node
+    index that draws it (None when there is none)."""
     index = _frame_indices(nodes)
     parents = scene.graph.transforms.parents
-    out = set()
+    out: list[tuple[str, int | None]] = []
     for frame in scene.graph.nodes_geometry:
         k = index.get(frame)
         if k is None:  # a primitive's own frame under a mesh node of several primitives
             k = index.get(str(parents.get(frame)))
-        if k in props:
-            out.add(str(frame))
+        out.append((str(frame), k))
     return out
 
 
