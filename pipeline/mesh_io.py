@@ -15,7 +15,8 @@ Vertices are merged by position (seams in UV or normals do not split a body), de
 faces and unreferenced vertices are dropped, and connected bodies are labelled, largest
 (by area) first. ``rig_mask`` keeps the bodies worth rigging, grown from the largest (or,
 in a glTF whose skinned meshes all lie apart from the largest body's region, from the
-largest skinned one: scenery placed beside a rigged character is not what was rigged): a
+largest skinned one: scenery placed beside a rigged character is not what was rigged),
+with every other skinned body wherever it lies (parts of a figure a gap apart): a
 body whose bounding box touches the rigged region's box is rigged when it has at least
 ``min_component_share`` of the largest body's area, or when it sticks out of that box
 (a limb of a figure assembled from separate parts). Small bodies inside the region (eyes,
@@ -866,7 +867,9 @@ def _rig_mask(
     """Vertices of the bodies to rig, grown from the largest body that is not a prop; where
     every one of the ``skinned`` bodies (per body: holds a glTF skinned mesh) lies apart
     from that region, grown again from the largest of those: what the artist rigged, not
-    scenery beside it.
+    scenery beside it. Once the region holds a skinned body, every other skinned body
+    joins it wherever it lies (a drone's wing plates a gap apart from its hull), and the
+    region grows on from there.
 
     A body joins when its box touches the rigged region (the union box of the bodies
     chosen so far, grown by a margin) and it is either big (area >= ``min_share`` of the
@@ -878,20 +881,25 @@ def _rig_mask(
     lo, hi = _component_boxes(verts, component, len(areas))
     free = np.ones(len(areas), np.bool_) if props is None or props.all() else ~props
     first = int(np.flatnonzero(free)[0])
+    linked = np.zeros(len(areas), np.bool_) if skinned is None else skinned & free
     chosen = _grown(lo, hi, areas, free, first, min_share)
     if skinned is not None and (free & skinned).any():
         margin = TOUCH_MARGIN_REL * float(np.linalg.norm(hi[first] - lo[first]))
         near = np.all((lo <= hi[chosen].max(axis=0) + margin)
                       & (hi >= lo[chosen].min(axis=0) - margin), axis=1)
         if not (near & free & skinned).any():  # every skinned body lies apart from it
-            chosen = _grown(lo, hi, areas, free, int(np.flatnonzero(free & skinned)[0]),
-                            min_share)
+            first = int(np.flatnonzero(free & skinned)[0])
+            chosen = _grown(lo, hi, areas, free, first, min_share)
+        if chosen[linked].any():  # the rest of the skin's bodies, wherever they lie
+            chosen = _grown(lo, hi, areas, free, first, min_share, linked)
     return chosen[component]
 
 
 def _grown(lo: NDArray[np.float64], hi: NDArray[np.float64], areas: NDArray[np.float64],
-           free: NDArray[np.bool_], first: int, min_share: float) -> NDArray[np.bool_]:
-    """Per body: rigged, growing from body ``first`` (see :func:`_rig_mask`)."""
+           free: NDArray[np.bool_], first: int, min_share: float,
+           linked: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+    """Per body: rigged, growing from body ``first`` (see :func:`_rig_mask`); ``linked``
+    bodies apart from the region, once it has stopped growing, join it wherever they lie."""
     margin = TOUCH_MARGIN_REL * float(np.linalg.norm(hi[first] - lo[first]))
     big = (areas >= min_share * areas[first]) & free
     chosen = np.zeros(len(areas), np.bool_)
@@ -902,6 +910,8 @@ def _grown(lo: NDArray[np.float64], hi: NDArray[np.float64], areas: NDArray[np.f
         touching = np.all((lo <= region_hi) & (hi >= region_lo), axis=1)
         sticks_out = np.any((lo < region_lo) | (hi > region_hi), axis=1)
         new = touching & (big | sticks_out) & free & ~chosen
+        if not new.any() and linked is not None:  # the linked bodies apart from the region
+            new = linked & ~touching & ~chosen
         if not new.any():
             return chosen
         chosen |= new

@@ -123,3 +123,30 @@ def test_scenery_beside_a_skinned_figure_is_not_what_is_rigged() -> None:
     res = run_pipeline(MeshSource(data, "gltf"), PipelineOptions(physics_preview=False))
     assert res.skeleton.classification == "biped"
     assert float(np.max(np.abs(res.skeleton.positions[:, 0]))) < 1.0  # the block is at x = 30
+
+
+def _drone() -> tuple[trimesh.Trimesh, list[trimesh.Trimesh]]:
+    """A ball 0.5 m across with three wing plates on each side, each 0.1 m from the next:
+    one skinned mesh of seven separate bodies (a flying robot built of rigid parts)."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
+    plates = []
+    for x in (0.45, 0.85, 1.25):
+        for side in (-1.0, 1.0):
+            plate = trimesh.creation.box(extents=(0.3, 0.05, 0.2))
+            plate.apply_translation([side * x, 0.0, 0.0])
+            plates.append(plate)
+    return ball, plates
+
+
+def test_skinned_parts_apart_from_the_body_are_rigged() -> None:
+    """Wing plates skinned with the body but lying a gap apart from it (wider than the
+    loader's touching margin) are what the artist rigged: every part is rigged, and the
+    skeleton reaches the outermost plates on both sides."""
+    ball, plates = _drone()
+    data = _gltf(trimesh.util.concatenate([ball, *plates]), [])
+    mesh = mesh_io.load_mesh(data, file_type="gltf", options=PipelineOptions())
+    for part in (ball, *plates):
+        assert _rigged_share(mesh, part) == 1.0
+    res = run_pipeline(MeshSource(data, "gltf"), PipelineOptions(physics_preview=False))
+    x = np.asarray(res.skeleton.positions)[:, 0]
+    assert x.min() < -1.0 and x.max() > 1.0  # the outer plates span |x| 1.1-1.4 m
