@@ -55,11 +55,11 @@ STRAP_RATIO = 0.35
 
 
 def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
-        options: PipelineOptions) -> ChordalAxis:
+        options: PipelineOptions, find_torso: bool = True) -> ChordalAxis:
     """Chordal axis of ``tri``, pruned and made into a tree, in image coordinates.
 
     ``up_alignment`` is |up . v|, the cosine between the mesh's up axis and the image's +y;
-    the humanoid reasoning only runs when the figure is seen upright.
+    the humanoid reasoning only runs when the figure is seen upright, and only when ``find_torso``.
     """
     graph, terminals = _raw_axis(tri)
     before = _count_branches(graph.g)
@@ -69,7 +69,8 @@ def run(tri: Triangulation, sil: Silhouette, *, up_alignment: float,
     _merge_close_junctions(graph, boundary)
     cuts = _break_cycles(graph, boundary)
     _prune_short(graph, options.prune_min_edges)
-    torso = biped.rebuild(graph, sil, up_alignment=up_alignment, spacing=tri.spacing)
+    torso = (biped.rebuild(graph, sil, up_alignment=up_alignment, spacing=tri.spacing)
+             if find_torso else None)
     roles, spine_nodes = (torso.roles, torso.spine_nodes) if torso else ({}, set())
     ground = _ground_line(sil) if up_alignment >= STANDING_VIEW else None
     narrow = (_prune_inner_growths(graph, sil.geometry, _torso_nodes(roles), spine_nodes)

@@ -113,14 +113,15 @@ def run_pipeline(
         proj = side
     with timer.stage("refinement"):
         surface = RigSurface.build(mesh)  # one ray index (BVH) for every ray-casting stage
-    curve, decomp, skel = _lift_and_build(mesh, proj, axis, opts, timer, surface)
+    sil, tri, axis, (curve, decomp, skel) = _built_look(mesh, proj, (sil, tri, axis), opts,
+                                                        timer, surface)
     if skel.classification != "biped":
         # no biped: look again along the thinnest horizontal direction (a standing walker's
         # front, a four-legged animal's exact side); see _better_look for which is kept
         thin = projection.thin_view(mesh, proj, options=opts)
         if thin is not None:
-            sil2, tri2, axis2, _ = _look(mesh, thin, opts, timer)
-            again = _lift_and_build(mesh, thin, axis2, opts, timer, surface)
+            sil2, tri2, axis2, again = _built_look(mesh, thin, _look(mesh, thin, opts, timer)[:3],
+                                                   opts, timer, surface)
             if _better_look(again[2], skel):
                 proj, sil, tri, axis = thin, sil2, tri2, axis2
                 curve, decomp, skel = again
@@ -196,6 +197,22 @@ def _feet(skel: Skeleton) -> int:
     return int(skel.diagnostics["classification"]["ground_contacts"])
 
 
+def _built_look(mesh: Mesh, proj: Projection,
+                look: tuple[Silhouette, Triangulation, ChordalAxis], opts: PipelineOptions,
+                timer: StageTimer, surface: RigSurface
+                ) -> tuple[Silhouette, Triangulation, ChordalAxis,
+                           tuple[CurveSkeleton, Decomposition, Skeleton]]:
+    """One look's outline, triangulation and axis, and what they are built into. A torso
+    the biped template could not dress (a fish's forked tail taken for a pelvis and legs)
+    leaves a shape that is no biped: its axis is pruned again with no torso, and built."""
+    sil, tri, axis = look
+    built = _lift_and_build(mesh, proj, axis, opts, timer, surface)
+    if built[2].classification == "other" and axis.diagnostics["humanoid"]:
+        sil, tri, axis, _ = _look(mesh, proj, opts, timer, find_torso=False)
+        built = _lift_and_build(mesh, proj, axis, opts, timer, surface)
+    return sil, tri, axis, built
+
+
 def _lift_and_build(mesh: Mesh, proj: Projection, axis: ChordalAxis, opts: PipelineOptions,
                     timer: StageTimer, surface: RigSurface
                     ) -> tuple[CurveSkeleton, Decomposition, Skeleton]:
@@ -218,7 +235,7 @@ def _lift_and_build(mesh: Mesh, proj: Projection, axis: ChordalAxis, opts: Pipel
 
 
 def _look(mesh: Mesh, view: Projection, opts: PipelineOptions, timer: StageTimer, *,
-          second_looks: bool = False
+          second_looks: bool = False, find_torso: bool = True
           ) -> tuple[Silhouette, Triangulation, ChordalAxis,
                      tuple[Projection | None, Projection | None]]:
     """Outline, triangulation and chordal axis along ``view``; with ``second_looks``, and
@@ -232,8 +249,8 @@ def _look(mesh: Mesh, view: Projection, opts: PipelineOptions, timer: StageTimer
         tri = triangulation.run(sil, options=opts)
     with timer.stage("chordal_axis"):
         axis = chordal_axis.run(
-            tri, sil, up_alignment=float(abs(mesh.up @ view.basis[1])), options=opts
-        )
+            tri, sil, up_alignment=float(abs(mesh.up @ view.basis[1])), options=opts,
+            find_torso=find_torso)
         again: tuple[Projection | None, Projection | None] = (None, None)
         if second_looks and not axis.diagnostics["humanoid_firm"]:
             again = (projection.front_view(mesh, view, options=opts),
