@@ -43,7 +43,7 @@ LONG_LIMB = 7.0  # a leaf branch longer than this many radii gets a middle joint
 GROUND_SHARE = 0.15  # leaves this low (share of the height) end legs
 FLEX_SEGMENT = 0.15  # with no template, trunk bones are at most this share of the axis's length
 TRUNK_SHARE = 0.9  # ...on paths at least this share as long as the longest (the trunk)
-TRUNK_THICK = 0.12  # ...and at least this share as thick as its thickest branch (not a spine ray)
+TRUNK_THICK = 0.2  # ...and at least this share as thick as its thickest branch (no thin leg)
 MIN_BONE = 1.0  # middle joints at least this many median radii apart along the axis
 THIN_FLOOR = 0.4  # off the trunk, a branch's radius for bends and spacing: >= this x the body's
 UPRIGHT_DEG = 30.0  # a single chain whose ends lie this close to the up axis stands up
@@ -505,7 +505,8 @@ def _trunk_branches(curve: CurveSkeleton) -> set[int]:
     """Branches on a path (by arc length) through the curve skeleton's tree at least
     TRUNK_SHARE as long as its longest: the body and whatever continues it, and alike for
     each of a symmetric shape's like limbs; but not those under TRUNK_THICK as thick (by
-    median radius) as the thickest such branch (a fin's rays, thin rails)."""
+    median radius) as the thickest such branch (a fin's rays, thin rails, a spider's or a
+    crab's long thin legs: limbs, with their bends and middle joints only)."""
     g = nx.minimum_spanning_tree(biped_template.curve_graph(curve), weight="length")
     reach: dict[tuple[int, int], float] = {}  # (u, v): longest path from v away from u
 
