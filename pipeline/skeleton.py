@@ -68,6 +68,8 @@ HAND_BONES = frozenset(f"{side}{bone}" for side in ("left", "right") for bone in
 SPUR = 2.0  # a side growth reaching less than this many body radii from its junction is none
 PARALLEL = 0.9  # ...as is one lying for this share of its length inside a template limb
 DIGIT_MAX = 1.5  # a finger is at most this many hand lengths long
+SOLID_LEGS = 0.35  # ...with legs as solid as its torso: leg_solidity at least this
+SOLID_MIN_VERTICES = 4
 STANDING_MIN = 1.0  # a biped's body, arms and head aside, is at least as tall as it is long
 PULL_DEPTH = 1e3  # fallback inward step, in units of the surface offset, when a ray misses
 
@@ -88,17 +90,44 @@ def run(mesh: Mesh, axis: ChordalAxis, curve: CurveSkeleton, decomposition: Deco
 
     ``surface`` is the run's shared ray index over the rigged faces (built when absent). A
     biped whose body, its arms and head aside, is not taller than it is long (a shark whose
-    fins the template took for legs) is built again without the biped template.
+    fins the template took for legs), or whose legs are flat (a tall fish's fins, a drone's
+    blades), is built again without the biped template.
     """
     skel = _build(mesh, axis, curve, decomposition, options=options, surface=surface)
     if skel.classification != "biped":
         return skel
-    ratio = standing_ratio(mesh, skel)
-    if ratio < STANDING_MIN:
+    ratio, solid = standing_ratio(mesh, skel), leg_solidity(mesh, skel)
+    if ratio < STANDING_MIN or solid < SOLID_LEGS:
         skel = _build(mesh, axis, curve, decomposition, options=options, surface=surface,
                       biped=False)
-    evidence = {**skel.diagnostics["classification"], "biped_standing_ratio": ratio}
+    evidence = {**skel.diagnostics["classification"], "biped_standing_ratio": ratio,
+                "biped_leg_solidity": solid}
     return replace(skel, diagnostics={**skel.diagnostics, "classification": evidence})
+
+
+def leg_solidity(mesh: Mesh, skel: Skeleton) -> float:
+    """How round a biped's legs are against its torso: the median over its four leg bones
+    of the roundness of the vertices each drives (their spread across the thinnest
+    direction over that across the next, as standard deviations: a leg's is about 0.8, a
+    fin's or a blade's near 0; under SOLID_MIN_VERTICES vertices, 0), over the roundness of
+    those its hips, spine and chest drive together. A cut-out figure, flat all through,
+    has legs as round as its torso."""
+    legs = [_roundness(mesh, skel, (bone,)) for bone in
+            ("leftUpperLeg", "rightUpperLeg", "leftLowerLeg", "rightLowerLeg")]
+    torso = _roundness(mesh, skel, ("hips", "spine", "chest"))
+    return float(np.median(legs)) / max(torso, 1e-12)
+
+
+def _roundness(mesh: Mesh, skel: Skeleton, bones: tuple[str, ...]) -> float:
+    """Spread across the thinnest direction over that across the next of the vertices the
+    humanBones ``bones`` drive (0 under SOLID_MIN_VERTICES of them)."""
+    index = {n: i for i, n in enumerate(skel.names)}
+    joints = [index[skel.humanoid[b]] for b in bones if b in skel.humanoid]
+    v = np.asarray(mesh.vertices, np.float64)[np.isin(np.asarray(skel.vertex_joint), joints)]
+    if len(v) < SOLID_MIN_VERTICES:
+        return 0.0
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(v.T)), 0.0))
+    return float(spread[0] / max(spread[1], 1e-12))
 
 
 def standing_ratio(mesh: Mesh, skel: Skeleton) -> float:
