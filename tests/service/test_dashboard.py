@@ -205,14 +205,18 @@ def test_upload_through_the_page_and_inspect_the_rig(tab: Page, server: ApiServe
 
 
 def _bone_motion(page: Any, mode: str) -> tuple[float, float]:
-    """Animation time advanced and how far the joint markers moved over 0.6 s of ``mode``."""
+    """Animation time advanced and how far the joint markers moved from where they were,
+    at most, over 0.6 s of ``mode`` (five looks 0.15 s apart: two looks alone can fall on
+    like phases of a looping clip, where the markers are back where they were)."""
     page.check(f"#layers input[name=anim][value={mode}]")
     page.wait_for_timeout(200)
     js = "window.autoragdoll.viewer.model.jointMarkers.children.map(m => m.position.toArray())"
     t0, p0 = _stats(page)["time"], np.array(page.evaluate(js))
-    page.wait_for_timeout(600)
-    t1, p1 = _stats(page)["time"], np.array(page.evaluate(js))
-    return t1 - t0, float(np.abs(p1 - p0).max())
+    moved = 0.0
+    for _ in range(4):
+        page.wait_for_timeout(150)
+        moved = max(moved, float(np.abs(np.array(page.evaluate(js)) - p0).max()))
+    return _stats(page)["time"] - t0, moved
 
 
 def test_animations_play(tab: Page, server: ApiServer, tmp_path: Path) -> None:
